@@ -1,0 +1,369 @@
+"""Field specs, validation and the msgpack codec: the rules every message on the bus follows.
+
+A message is a frozen dataclass whose fields are declared with `spec(...)` (kind, shape, unit, frame,
+doc). The same specs drive validation on construction, encoding, decoding and the generated docs, so
+the contract is written down once.
+
+Wire format: a msgpack map ``{"v": VERSION, "type": TYPE, "stamp_ns": int, <field>: <value>, ...}``.
+Arrays are nested lists of float64 (row-major), images are msgpack bin, optional values are nil.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal, Self, TypeVar
+
+import msgpack
+import numpy as np
+
+INT64_MAX = 2**63 - 1
+NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+"""Camera and service names: they become Zenoh key chunks, so no '/', '*', '$' or '?'."""
+
+Kind = Literal["int", "float", "bool", "str", "name", "bytes", "array", "map", "list"]
+
+_WIRE_NAMES = {dict: "map", list: "list", tuple: "list", str: "str", bytes: "bytes", int: "int",
+               float: "float", bool: "bool", type(None): "nil"}
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message. `reason` names the field and what is wrong with it."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class FieldError(ValueError):
+    """A field value that breaks its spec. Raised on construction; decoding turns it into DecodeError."""
+
+    def __init__(self, path: str, what: str) -> None:
+        super().__init__(f"{path}: {what}")
+        self.path = path
+        self.what = what
+
+
+def _tn(value: object) -> str:
+    """Type name of a value in msgpack terms, for error reasons (never the value: it may be huge)."""
+    return _WIRE_NAMES.get(type(value), type(value).__name__)
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """What one field is: its kind and limits (checked), its unit, frame and meaning (documented).
+
+    kind: int (bounded, default [0, 2^63-1]), float (finite), bool, str (UTF-8, max_len bytes, optional
+    choices), name (NAME_RE), bytes (max_len), array (float64 of fixed shape), map (name -> `item`
+    kind, at most max_len entries), list (of the Struct class `item`, min_len..max_len entries).
+    lo, hi: inclusive bounds of an int or float, or of a map's values. unit, frame, doc: for people and
+    for the generated docs; `name` is filled in from the dataclass field.
+    """
+
+    kind: Kind
+    doc: str
+    unit: str = ""
+    frame: str = ""
+    shape: tuple[int, ...] = ()
+    optional: bool = False
+    choices: tuple[str, ...] = ()
+    max_len: int = 64
+    min_len: int = 0
+    lo: float | None = None
+    hi: float | None = None
+    item: Any = None
+    name: str = ""
+
+    def coerce(self, value: Any) -> Any:
+        """Check `value` against the spec and return it in canonical form (int, float, read-only array)."""
+        path = self.name
+        if value is None:
+            if self.optional:
+                return None
+            raise FieldError(path, "is nil, but the field is required")
+        match self.kind:
+            case "int":
+                return _int(value, path, self.lo, self.hi)
+            case "float":
+                return _float(value, path, self.lo, self.hi)
+            case "bool":
+                if not isinstance(value, bool | np.bool_):
+                    raise FieldError(path, f"expected a bool, got {_tn(value)}")
+                return bool(value)
+            case "str" | "name":
+                return self._str(value, path)
+            case "bytes":
+                if isinstance(value, bytearray | memoryview):
+                    value = bytes(value)
+                if not isinstance(value, bytes):
+                    raise FieldError(path, f"expected bytes (msgpack bin), got {_tn(value)}")
+                if len(value) > self.max_len:
+                    raise FieldError(path, f"{len(value)} bytes, more than the limit of {self.max_len}")
+                return value
+            case "array":
+                return _array(value, self.shape, path)
+            case "map":
+                return self._map(value, path)
+            case "list":
+                if not isinstance(value, list | tuple):
+                    raise FieldError(path, f"expected a list, got {_tn(value)}")
+                self._check_len(len(value), path)
+                for i, item in enumerate(value):
+                    if not isinstance(item, self.item):
+                        raise FieldError(f"{path}[{i}]", f"expected {self.item.__name__}, got {_tn(item)}")
+                return tuple(value)
+        raise AssertionError(f"unknown kind {self.kind}")
+
+    def _str(self, value: Any, path: str) -> str:
+        if not isinstance(value, str):
+            raise FieldError(path, f"expected a str, got {_tn(value)}")
+        if self.kind == "name":
+            if not NAME_RE.fullmatch(value):
+                raise FieldError(path, f"{_short(value)} is not a name (1-64 of A-Z a-z 0-9 _ -)")
+            return value
+        try:
+            n = len(value.encode("utf-8"))
+        except UnicodeEncodeError:
+            raise FieldError(path, "is not valid UTF-8") from None
+        if n > self.max_len:
+            raise FieldError(path, f"{n} bytes of UTF-8, more than the limit of {self.max_len}")
+        if self.choices and value not in self.choices:
+            raise FieldError(path, f"{_short(value)} is not one of {', '.join(self.choices)}")
+        return value
+
+    def _map(self, value: Any, path: str) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise FieldError(path, f"expected a map, got {_tn(value)}")
+        self._check_len(len(value), path)
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            if not isinstance(key, str) or not NAME_RE.fullmatch(key):
+                raise FieldError(path, f"key {_short(key)} is not a name (1-64 of A-Z a-z 0-9 _ -)")
+            check = _int if self.item == "int" else _float
+            out[key] = check(item, f"{path}[{key!r}]", self.lo, self.hi)
+        return out
+
+    def _check_len(self, n: int, path: str) -> None:
+        if not self.min_len <= n <= self.max_len:
+            raise FieldError(path, f"{n} entries, expected {self.min_len} to {self.max_len}")
+
+    def to_wire(self, value: Any) -> Any:
+        """The msgpack-ready form of a coerced value."""
+        if value is None:
+            return None
+        if self.kind == "array":
+            return value.tolist()
+        if self.kind == "list":
+            return [item.to_wire() for item in value]
+        if self.kind == "map":
+            return dict(value)
+        return value
+
+    def from_wire(self, raw: Any) -> Any:
+        """Turn nested maps into Structs; every other kind is checked by `coerce` on construction."""
+        if self.kind != "list" or not isinstance(raw, list):
+            return raw
+        self._check_len(len(raw), self.name)
+        items = []
+        for i, item in enumerate(raw):
+            if not isinstance(item, dict):
+                raise FieldError(f"{self.name}[{i}]", f"expected a map, got {_tn(item)}")
+            try:
+                items.append(self.item.from_wire(item))
+            except FieldError as e:
+                raise FieldError(f"{self.name}[{i}].{e.path}", e.what) from None
+        return items
+
+
+def _int(value: Any, path: str, lo: float | None, hi: float | None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise FieldError(path, f"expected an integer, got {_tn(value)}")
+    value = int(value)
+    lo = 0 if lo is None else lo
+    hi = INT64_MAX if hi is None else hi
+    if not lo <= value <= hi:
+        raise FieldError(path, f"{_short(value)} is outside [{lo}, {hi}]")
+    return value
+
+
+def _float(value: Any, path: str, lo: float | None, hi: float | None) -> float:
+    if not _is_number(value):
+        raise FieldError(path, f"expected a number, got {_tn(value)}")
+    try:
+        x = float(value)
+    except OverflowError:
+        raise FieldError(path, "number too large for a float64") from None
+    if not math.isfinite(x):
+        raise FieldError(path, f"not finite ({x})")
+    if (lo is not None and x < lo) or (hi is not None and x > hi):
+        raise FieldError(path, f"{x} is outside [{lo}, {hi}]")
+    return x
+
+
+def _check_nested(value: Any, shape: tuple[int, ...], path: str, top: bool = True) -> None:
+    """Strict structure check for nested lists: numpy would happily turn '1.5' or True into a float."""
+    if not shape:
+        if not _is_number(value):
+            raise FieldError(path, f"expected a number, got {_tn(value)}")
+        return
+    of_shape = f" (shape {shape})" if top and len(shape) > 1 else ""
+    if not isinstance(value, list | tuple):
+        raise FieldError(path, f"expected a list of {shape[0]}{of_shape}, got {_tn(value)}")
+    if len(value) != shape[0]:
+        raise FieldError(path, f"expected {shape[0]} entries{of_shape}, got {len(value)}")
+    if len(shape) == 1 and all(type(x) is float or type(x) is int for x in value):
+        return  # the common case, what msgpack gives: no per-element calls
+    for i, item in enumerate(value):
+        _check_nested(item, shape[1:], f"{path}[{i}]", top=False)
+
+
+def _array(value: Any, shape: tuple[int, ...], path: str) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise FieldError(path, f"expected numbers, got an array of {value.dtype}")
+        if value.shape != shape:
+            raise FieldError(path, f"expected shape {shape}, got {value.shape}")
+        arr = value.astype(np.float64)  # a copy: the message must not change when the caller's array does
+    else:
+        _check_nested(value, shape, path)
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (OverflowError, ValueError, TypeError):
+            raise FieldError(path, "numbers out of float64 range") from None
+    if not np.isfinite(arr).all():
+        index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise FieldError(path + "".join(f"[{i}]" for i in index), f"not finite ({arr[index]})")
+    arr.setflags(write=False)
+    return arr
+
+
+def spec(kind: Kind, doc: str, **limits: Any) -> Any:
+    """Declare a message field: `x: np.ndarray = spec("array", "ball position", unit="m", shape=(3,))`."""
+    return dataclasses.field(repr=kind != "bytes", metadata={"spec": FieldSpec(kind, doc, **limits)})
+
+
+class Struct:
+    """A frozen group of spec'd fields, validated on construction. Messages and nested items are Structs."""
+
+    FIELDS: ClassVar[tuple[FieldSpec, ...]] = ()
+
+    def __post_init__(self) -> None:
+        for f in self.FIELDS:
+            object.__setattr__(self, f.name, f.coerce(getattr(self, f.name)))
+        self._check()
+
+    def _check(self) -> None:
+        """Rules across fields (a frame's size, a trajectory's continuity); raise FieldError."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_equal(getattr(self, f.name), getattr(other, f.name)) for f in self.FIELDS)
+
+    def to_wire(self) -> dict[str, Any]:
+        return {f.name: f.to_wire(getattr(self, f.name)) for f in self.FIELDS}
+
+    @classmethod
+    def from_wire(cls, raw: dict[Any, Any]) -> Self:
+        """Build from a decoded msgpack map; exactly the declared fields must be present."""
+        names = {f.name for f in cls.FIELDS}
+        for f in cls.FIELDS:
+            if f.name not in raw:
+                raise FieldError(f.name, "missing")
+        for key in raw:
+            if key not in names:
+                raise FieldError(key if isinstance(key, str) else _short(key), "unknown field")
+        return cls(**{f.name: f.from_wire(raw[f.name]) for f in cls.FIELDS})
+
+
+def _equal(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+    return a == b
+
+
+class Message(Struct):
+    """A top-level message: a Struct whose first field is stamp_ns, with a type name and a version."""
+
+    TYPE: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 4096
+    """Largest payload accepted; checked before unpacking so a huge payload costs nothing."""
+
+
+S = TypeVar("S", bound=type[Struct])
+M = TypeVar("M", bound=Message)
+
+
+def schema(cls: S) -> S:
+    """Class decorator: make `cls` a frozen dataclass and collect its field specs into `cls.FIELDS`."""
+    cls = dataclass(frozen=True, eq=False)(cls)
+    specs = []
+    for f in dataclasses.fields(cls):
+        if "spec" not in f.metadata:
+            raise TypeError(f"{cls.__name__}.{f.name}: declare the field with spec(...)")
+        specs.append(dataclasses.replace(f.metadata["spec"], name=f.name))
+    cls.FIELDS = tuple(specs)
+    if issubclass(cls, Message):
+        if specs[0].name != "stamp_ns":
+            raise TypeError(f"{cls.__name__}: the first field must be stamp_ns")
+        if {"v", "type"} & {f.name for f in specs}:
+            raise TypeError(f"{cls.__name__}: 'v' and 'type' are reserved")
+        cls.TYPE = cls.__name__
+    return cls
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack payload of `msg` (already valid: it was checked when it was built)."""
+    payload = msgpack.packb({"v": msg.VERSION, "type": msg.TYPE, **msg.to_wire()}, use_bin_type=True)
+    if len(payload) > msg.MAX_BYTES:
+        raise ValueError(f"{msg.TYPE}: {len(payload)} bytes encoded, more than MAX_BYTES = {msg.MAX_BYTES}")
+    return payload
+
+
+_MISSING = object()
+
+
+def decode_as(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+    """Decode and validate a payload of a known message type; any problem raises DecodeError."""
+    name = cls.TYPE
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise DecodeError(f"{name}: payload: expected bytes, got {_tn(payload)}")
+    size = memoryview(payload).nbytes
+    if size > cls.MAX_BYTES:
+        raise DecodeError(f"{name}: payload: {size} bytes, more than the limit of {cls.MAX_BYTES}")
+    try:
+        raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # the C unpacker raises a zoo of types; all of them mean "not msgpack"
+        raise DecodeError(f"{name}: payload: not valid msgpack ({type(e).__name__}: {str(e)[:60]})") from None
+    if not isinstance(raw, dict):
+        raise DecodeError(f"{name}: payload: expected a msgpack map, got {_tn(raw)}")
+    raw = dict(raw)
+    type_name = raw.pop("type", _MISSING)
+    if type_name is _MISSING:
+        raise DecodeError(f"{name}.type: missing")
+    if type_name != name:
+        raise DecodeError(f"{name}.type: expected {name!r}, got {_short(type_name)}")
+    version = raw.pop("v", _MISSING)
+    if version is _MISSING:
+        raise DecodeError(f"{name}.v: missing")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise DecodeError(f"{name}.v: expected an integer schema version, got {_tn(version)}")
+    if version != cls.VERSION:
+        raise DecodeError(f"{name}.v: schema version {_short(version)} is not supported "
+                          f"(expected {cls.VERSION})")
+    try:
+        return cls.from_wire(raw)
+    except FieldError as e:
+        raise DecodeError(f"{name}.{e.path}: {e.what}") from None

@@ -1,0 +1,117 @@
+"""The WAM as Pinocchio sees it, built from the same MJCF file that MuJoCo simulates.
+
+The planner (IK, torque checks) and the driver (inverse dynamics) both need the arm model, also in the
+lab where sim_bridge does not run, so they load `wam7.xml` by path through this module instead of
+importing sim_bridge. `pin.buildModelFromMJCF` reads the kinematic tree, inertias, armature, damping and
+joint ranges, but (Pinocchio 4.1) it ignores the placement of the root body (`wam_base`) in the world,
+places sites relative to the joint instead of their body (wrong where a joint has a `pos`), and does not
+read the actuators' torque limits. All three are taken here from the same file, so nothing is written
+down twice; tests/unit/test_wam_model.py checks the result against MuJoCo.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+#: Default location of the arm description inside this repository.
+DEFAULT_WAM_MJCF = Path(__file__).resolve().parent.parent / "sim_bridge" / "models" / "barrett_wam" / "wam7.xml"
+
+ARM_JOINTS = tuple(f"wam_j{i}" for i in range(1, 8))
+
+#: Joint speed limit [rad/s]. Barrett publishes none; 10 rad/s is what the RL group's optimisers use
+#: (shared/reference/barrett_wam.md, 1.3).
+QD_MAX = np.full(7, 10.0)
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """Pinocchio model of the 7-DoF WAM with racket, in the world frame W, plus its limits."""
+
+    model: pin.Model
+    q_min: np.ndarray  #: joint position lower limits [rad]
+    q_max: np.ndarray  #: joint position upper limits [rad]
+    qd_max: np.ndarray  #: joint speed limits [rad/s]
+    tau_max: np.ndarray  #: joint torque limits [N m] (the actuators' ctrlrange)
+    racket_frame: int  #: frame id of site `racket` (centre of the face, z along the face normal)
+    flange_frame: int  #: frame id of site `flange` (DH frame 7)
+
+    def new_data(self) -> pin.Data:
+        return self.model.createData()
+
+
+def _root_placement(root: ET.Element) -> pin.SE3:
+    """Pose of body `wam_base` in W, from its MJCF `pos` and `quat` (w, x, y, z)."""
+    base = root.find(".//body[@name='wam_base']")
+    if base is None:
+        raise ValueError("arm MJCF has no body named 'wam_base'")
+    return _local_pose(base)
+
+
+def _local_pose(element: ET.Element) -> pin.SE3:
+    """`pos` and `quat` (w, x, y, z) of an MJCF element in its parent body."""
+    pos = np.array([float(v) for v in element.get("pos", "0 0 0").split()])
+    w, x, y, z = (float(v) for v in element.get("quat", "1 0 0 0").split())
+    return pin.SE3(pin.Quaternion(w, x, y, z).normalized().matrix(), pos)
+
+
+def _fix_site_frames(model: pin.Model, root: ET.Element) -> None:
+    """Place every site frame relative to its parent body's frame, as MJCF means it."""
+    for body in root.iter("body"):
+        for site in body.findall("site"):
+            if not model.existFrame(site.get("name"), pin.FrameType.OP_FRAME):
+                continue
+            body_frame = model.frames[model.getFrameId(body.get("name"), pin.FrameType.BODY)]
+            site_frame = model.frames[model.getFrameId(site.get("name"), pin.FrameType.OP_FRAME)]
+            site_frame.placement = body_frame.placement * _local_pose(site)
+
+
+def _torque_limits(root: ET.Element) -> np.ndarray:
+    """Torque limit per arm joint [N m] from the `motor` actuators' symmetric ctrlrange."""
+    tau_max = np.full(7, np.nan)
+    for motor in root.iter("motor"):
+        joint = motor.get("joint")
+        if joint in ARM_JOINTS:
+            lo, hi = (float(v) for v in motor.get("ctrlrange", "").split())
+            if lo != -hi:
+                raise ValueError(f"actuator {motor.get('name')}: ctrlrange must be symmetric, got {lo} {hi}")
+            tau_max[ARM_JOINTS.index(joint)] = hi
+    if np.isnan(tau_max).any():
+        missing = [j for j, t in zip(ARM_JOINTS, tau_max, strict=True) if np.isnan(t)]
+        raise ValueError(f"arm MJCF has no motor with a ctrlrange for {missing}")
+    return tau_max
+
+
+def load_arm_model(path: str | Path = DEFAULT_WAM_MJCF) -> ArmModel:
+    """Build the arm model from `wam7.xml` (or another MJCF with the same names)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"arm model file not found: {path}")
+    root = ET.parse(path).getroot()
+    model = pin.buildModelFromMJCF(str(path))
+    names = tuple(model.names[1:])
+    if names != ARM_JOINTS:
+        raise ValueError(f"{path}: expected joints {ARM_JOINTS}, found {names}")
+    # buildModelFromMJCF puts the root body at the origin: move everything to where wam_base is.
+    X_W_base = _root_placement(root)
+    model.jointPlacements[1] = X_W_base * model.jointPlacements[1]
+    for frame in model.frames:
+        if frame.parentJoint == 0 and frame.name != "universe":
+            frame.placement = X_W_base * frame.placement
+    _fix_site_frames(model, root)
+    tau_max = _torque_limits(root)
+    model.effortLimit = tau_max.copy()
+    model.velocityLimit = QD_MAX.copy()
+    return ArmModel(
+        model=model,
+        q_min=model.lowerPositionLimit.copy(),
+        q_max=model.upperPositionLimit.copy(),
+        qd_max=QD_MAX.copy(),
+        tau_max=tau_max,
+        racket_frame=model.getFrameId("racket", pin.FrameType.OP_FRAME),
+        flange_frame=model.getFrameId("flange", pin.FrameType.OP_FRAME),
+    )

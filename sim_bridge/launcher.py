@@ -1,0 +1,262 @@
+"""The ball launcher: seeded serves to the robot's forehand, and replay of recorded initial ball states.
+
+Protocol (DESIGN section 6, after the paper's "randomly ... to the forehand of the robot", an area of
+1.24 x 0.7 m): a bounce point is drawn uniformly on the robot's forehand half-court, x in [0, 0.7],
+y in [-1.31, -0.07], and a net-crossing height of the ball centre uniformly in [0.25, 0.40] m above the
+surface; the launch velocity from the launcher's mouth (behind the opponent's end line) is then solved so
+that the ball, flown through the simulator's own physics (drag, Magnus when enabled), crosses the net at
+that height and bounces on that point. Solving against the simulator itself, not against a model of it,
+keeps the launcher exact and independent of the planner's ball model, which is what is being tested.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+BALL_RADIUS = 0.02  # [m]
+TABLE_HALF_X, TABLE_HALF_Y, TABLE_THICKNESS = 0.7625, 1.37, 0.025  # [m]
+NET_HALF_X, NET_HEIGHT = 0.915, 0.1525  # [m]
+FLOOR_Z = -0.76  # [m]
+
+
+@dataclass(frozen=True)
+class BallState:
+    """Initial state of a served ball in the world frame W."""
+
+    p_WB: tuple[float, float, float]  #: centre position [m]
+    v_WB: tuple[float, float, float]  #: linear velocity [m/s]
+    w_WB: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: angular velocity [rad/s]
+
+    def to_json(self) -> dict:
+        return {"p_WB": list(self.p_WB), "v_WB": list(self.v_WB), "w_WB": list(self.w_WB)}
+
+
+@dataclass(frozen=True)
+class LauncherConfig:
+    """Where the launcher stands and what it aims at. Ranges are uniform [low, high]."""
+
+    p_mouth_W: tuple[float, float, float] = (0.0, 1.62, 0.10)  #: ball centre at launch [m], W
+    bounce_x: tuple[float, float] = (0.0, 0.7)  #: first bounce x on the robot's court [m]
+    bounce_y: tuple[float, float] = (-1.31, -0.07)  #: first bounce y on the robot's court [m]
+    net_height: tuple[float, float] = (0.25, 0.40)  #: ball centre height above the surface at y = 0 [m]
+    spin_W: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: launch spin [rad/s] (acts only with Magnus on)
+    tolerance: float = 5e-4  #: aim accuracy on bounce point and net height [m]
+    max_iterations: int = 12
+
+
+@dataclass(frozen=True)
+class Aim:
+    """What one serve aims at, and what the solved launch achieves in the ball-only simulation."""
+
+    bounce_target_W: tuple[float, float]  #: [m]
+    net_height: float  #: [m]
+    bounce_W: tuple[float, float]  #: achieved first bounce [m]
+    net_crossing_z: float  #: achieved centre height at y = 0 [m]
+    flight_time: float  #: launch to first bounce [s]
+
+
+class LaunchSolveError(RuntimeError):
+    """The launch velocity for a target could not be found."""
+
+
+class Launcher:
+    """Draws serves with a seeded generator and solves their launch velocity in a ball-only copy of the scene."""
+
+    def __init__(self, scene_path: str | Path, config: LauncherConfig, rng: np.random.Generator,
+                 magnus: bool = False) -> None:
+        self.config = config
+        self._rng = rng
+        spec = mujoco.MjSpec.from_file(str(scene_path))
+        # Free flight only (drag, Magnus): the arm plays no part before the first bounce, and without
+        # contacts a poor first guess (through the net or onto the launcher's side) stays smooth.
+        spec.delete(spec.body("wam_base"))
+        for pair in list(spec.pairs):
+            spec.delete(pair)
+        self._model = spec.compile()
+        set_magnus(self._model, magnus)
+        self._data = mujoco.MjData(self._model)
+        self._dt = self._model.opt.timestep
+        self._nstate = mujoco.mj_stateSize(self._model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+
+    def draw(self) -> tuple[BallState, Aim]:
+        """One serve of the protocol: draw a target, solve the launch, return the initial state."""
+        c = self.config
+        target = (self._rng.uniform(*c.bounce_x), self._rng.uniform(*c.bounce_y))
+        h_net = self._rng.uniform(*c.net_height)
+        return self.solve(target, h_net)
+
+    def solve(self, bounce_target_W: tuple[float, float], net_height: float) -> tuple[BallState, Aim]:
+        """Launch velocity so that the ball crosses y = 0 at `net_height` and touches down on the target.
+
+        Two nested one-dimensional problems that are both well conditioned: for a flight time T, the
+        velocity that puts the ball on the target at T (a fixed-point iteration that moves the drag-free
+        aim point by the miss); and over T, the net-crossing height, which grows monotonically with T
+        (secant iteration). Each evaluation is one rollout of the ball-only model.
+        """
+        c = self.config
+        p0 = np.array(c.p_mouth_W, dtype=float)
+        target = np.array([bounce_target_W[0], bounce_target_W[1], BALL_RADIUS])
+        _, t_free = _drag_free_launch(p0, np.array([target[0], target[1], net_height]))
+        aim_offset = np.zeros(3)  # drag correction of the aim point, carried over between flight times
+
+        def flight(T: float) -> tuple[np.ndarray, float, np.ndarray]:
+            nonlocal aim_offset
+            for _ in range(c.max_iterations):
+                v = _ballistic_velocity(p0, target + aim_offset, T)
+                traj = self._fly(p0, v, T + 0.3)
+                miss = _position_at(traj, T) - target
+                if np.max(np.abs(miss)) < 0.25 * c.tolerance:
+                    break
+                aim_offset = aim_offset - miss
+            else:
+                raise LaunchSolveError(f"no launch reaches {bounce_target_W} in {T:.3f} s (miss {miss} m)")
+            return v, _net_height(traj), miss
+
+        T0, T1 = t_free, t_free * 1.05
+        v, z0, miss = flight(T0)
+        for _ in range(c.max_iterations):
+            if abs(z0 - net_height) < c.tolerance:
+                break
+            v1, z1, miss1 = flight(T1)
+            if z1 == z0:
+                break
+            T0, T1, z0, v, miss = T1, T1 + (net_height - z1) * (T1 - T0) / (z1 - z0), z1, v1, miss1
+        if abs(z0 - net_height) >= c.tolerance:
+            raise LaunchSolveError(f"launch for bounce {bounce_target_W}, net height {net_height:.3f} m did not "
+                                   f"converge: net height {z0:.4f} m")
+        state = BallState(tuple(p0.tolist()), tuple(v.tolist()), tuple(float(w) for w in c.spin_W))
+        achieved = target + miss
+        return state, Aim((float(target[0]), float(target[1])), float(net_height),
+                          (float(achieved[0]), float(achieved[1])), float(z0), float(T0))
+
+    def _fly(self, p0: np.ndarray, v0: np.ndarray, duration: float) -> np.ndarray:
+        """Free flight of the ball from p0 with v0 for `duration` [s]: rows (t, x, y, z)."""
+        d = self._data
+        mujoco.mj_resetData(self._model, d)
+        d.qpos[:3] = p0
+        d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+        d.qvel[:3] = v0
+        d.qvel[3:6] = self.config.spin_W
+        state0 = np.empty(self._nstate)
+        mujoco.mj_getState(self._model, d, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        states, _ = rollout.rollout(self._model, d, state0[None, :], nstep=int(duration / self._dt) + 1)
+        traj = np.vstack([state0[None, :4], states[0][:, :4]])
+        return traj
+
+
+def _ballistic_velocity(p0: np.ndarray, p1: np.ndarray, T: float, g: float = 9.81) -> np.ndarray:
+    """Launch velocity that reaches p1 from p0 in T seconds without drag [m/s]."""
+    return (p1 - p0 + np.array([0.0, 0.0, 0.5 * g * T**2])) / T
+
+
+def _position_at(traj: np.ndarray, t: float) -> np.ndarray:
+    """Ball centre at time t [s] by linear interpolation of rows (t, x, y, z)."""
+    return np.array([np.interp(t, traj[:, 0], traj[:, k]) for k in (1, 2, 3)])
+
+
+def _net_height(traj: np.ndarray) -> float:
+    """Centre height where the flight first passes the net plane y = 0 toward -y [m] (-inf if never)."""
+    past = np.nonzero(traj[:, 2] <= 0.0)[0]
+    if past.size == 0 or past[0] == 0:
+        return -math.inf
+    i = int(past[0])
+    s = traj[i - 1, 2] / (traj[i - 1, 2] - traj[i, 2])
+    return float(traj[i - 1, 3] + s * (traj[i, 3] - traj[i - 1, 3]))
+
+
+def _drag_free_launch(p0: np.ndarray, goal: np.ndarray, g: float = 9.81) -> tuple[np.ndarray, float]:
+    """First guess without drag: a parabola through the net plane at the goal height onto the bounce point.
+
+    With alpha = (0 - y0)/(y_b - y0) the fraction of the way at which the ball crosses y = 0, the height
+    there is z(alpha t_b) = z_n; solving the parabola for t_b gives the formula below (DESIGN section 7).
+    """
+    x_b, y_b, z_n = goal
+    z_t = BALL_RADIUS
+    alpha = (0.0 - p0[1]) / (y_b - p0[1])
+    arg = 2.0 * (z_n - alpha * z_t - (1.0 - alpha) * p0[2]) / (g * alpha * (1.0 - alpha))
+    if not 0.0 < alpha < 1.0 or arg <= 0.0:
+        raise LaunchSolveError(f"no parabola from {p0} over the net at {z_n} m onto ({x_b}, {y_b})")
+    t_b = math.sqrt(arg)
+    v = np.array([(x_b - p0[0]) / t_b, (y_b - p0[1]) / t_b, (z_t - p0[2] + 0.5 * g * t_b**2) / t_b])
+    return v, t_b
+
+
+def set_magnus(model: mujoco.MjModel, on: bool, coefficient: float = 0.067) -> None:
+    """Switch the ball's Magnus lift on or off in MuJoCo's ellipsoid fluid model.
+
+    MuJoCo's Magnus force is C_M rho V (w x v) with V the ball's volume; C_M = 0.067 reproduces the RL
+    group's lumped a = 0.001 (w x v) (shared/reference/table_tennis.md, 3.1). geom_fluid[5] is the
+    Magnus coefficient (layout: flag, blunt, slender, angular, Kutta, Magnus, ...).
+    """
+    gid = model.geom("ball").id
+    model.geom_fluid[gid, 5] = coefficient if on else 0.0
+
+
+def _vector(record: dict, key: str, where: str) -> tuple[float, float, float]:
+    if key not in record:
+        raise ValueError(f"{where}: missing field '{key}'")
+    value = record[key]
+    if not isinstance(value, list) or len(value) != 3:
+        raise ValueError(f"{where}: field '{key}' must be a list of 3 numbers, got {value!r}")
+    out = []
+    for x in value:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            raise ValueError(f"{where}: field '{key}' must hold numbers, got {x!r}")
+        if not math.isfinite(x):
+            raise ValueError(f"{where}: field '{key}' has a non-finite value {x!r}")
+        out.append(float(x))
+    return (out[0], out[1], out[2])
+
+
+def _check_start(p: tuple[float, float, float], where: str) -> None:
+    """Refuse a start inside the table, the net or the floor (the ball's sphere may not overlap them)."""
+    x, y, z = p
+    r = BALL_RADIUS
+    if abs(x) < TABLE_HALF_X + r and abs(y) < TABLE_HALF_Y + r and -TABLE_THICKNESS - r < z < r:
+        raise ValueError(f"{where}: start position {p} is inside the table")
+    if abs(x) < NET_HALF_X + r and abs(y) < 0.004 + r and 0.0 <= z < NET_HEIGHT + r:
+        raise ValueError(f"{where}: start position {p} is inside the net")
+    if z < FLOOR_Z + r:
+        raise ValueError(f"{where}: start position {p} is below the floor")
+
+
+def load_serve_file(path: str | Path) -> list[BallState]:
+    """Read recorded initial ball states; every record is checked before any is returned.
+
+    Format (docs/serves.md): {"format": "tt-serves", "version": 1, "serves": [{"p_WB": [x, y, z],
+    "v_WB": [vx, vy, vz], "w_WB": [wx, wy, wz]}, ...]} in the world frame W, SI units; w_WB optional.
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())  # NaN and Infinity parse as floats; _vector names the record
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != "tt-serves" or doc.get("version") != 1:
+        raise ValueError(f"{path}: expected a map with format 'tt-serves' and version 1")
+    records = doc.get("serves")
+    if not isinstance(records, list) or not records:
+        raise ValueError(f"{path}: 'serves' must be a non-empty list")
+    states = []
+    for i, record in enumerate(records):
+        where = f"{path}: serves[{i}]"
+        if not isinstance(record, dict):
+            raise ValueError(f"{where}: must be a map, got {type(record).__name__}")
+        p = _vector(record, "p_WB", where)
+        v = _vector(record, "v_WB", where)
+        w = _vector(record, "w_WB", where) if "w_WB" in record else (0.0, 0.0, 0.0)
+        _check_start(p, where)
+        states.append(BallState(p, v, w))
+    return states
+
+
+def write_serve_file(path: str | Path, states: list[BallState]) -> None:
+    """Write initial ball states in the format that load_serve_file reads."""
+    doc = {"format": "tt-serves", "version": 1, "serves": [s.to_json() for s in states]}
+    Path(path).write_text(json.dumps(doc, indent=1))

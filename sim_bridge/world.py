@@ -1,0 +1,263 @@
+"""SimWorld: the simulated table tennis world as a pure core (no Zenoh, no threads, no wall clock).
+
+It owns simulation time. Each `step(tau)` advances one control period (2 ms by default, several 0.5 ms
+physics steps), applies the joint torques (clamped to the actuators' limits), feeds the referee with the
+ball's contacts after every physics step, and renders every camera whenever a 1/60 s frame time falls in
+the period. Everything it reports carries the simulation time in integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from sim_bridge.launcher import Aim, BallState, Launcher, LauncherConfig, set_magnus
+from sim_bridge.referee import Outcome, Referee
+
+DEFAULT_SCENE = Path(__file__).resolve().parent / "models" / "barrett_wam" / "scene.xml"
+ARM_JOINTS = tuple(f"wam_j{i}" for i in range(1, 8))
+ARM_COLLISION_GEOMS = frozenset({"wam_upper_arm", "wam_forearm", "wam_wrist"})
+#: The RL group's default rest posture "RIGHT" (shared/reference/barrett_wam.md, 1.6): racket on the
+#: forehand side, just above table height behind the robot's end line.
+Q_COMFORT = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
+#: Where the ball waits between serves: on the floor far behind the launcher, outside every camera view.
+P_BALL_PARKED_W = (0.0, 5.5, -0.74)
+#: How long the ball stays in flight after the referee's decision before it is collected [ns].
+COLLECT_AFTER_NS = 300_000_000
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The vision cameras rendered offscreen."""
+
+    names: tuple[str, ...] = ("cam_left", "cam_right")
+    width: int = 640  #: [px]
+    height: int = 480  #: [px]
+    fps: int = 60  #: frames per second of simulated time
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    scene_path: Path = DEFAULT_SCENE
+    control_period_ns: int = 2_000_000  #: one `step` [ns]; a whole number of physics steps
+    magnus: bool = False  #: Magnus lift from spin on the ball
+    render: bool = True  #: render the vision cameras at `cameras.fps`
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    launcher: LauncherConfig = field(default_factory=LauncherConfig)
+    q_initial: tuple[float, ...] = Q_COMFORT  #: arm posture at reset [rad]
+    referee_timeout_ns: int = 4_000_000_000  #: a ball still undecided after this is judged [ns]
+
+
+@dataclass(frozen=True)
+class ArmState:
+    stamp_ns: int
+    q: np.ndarray  #: joint positions [rad]
+    qd: np.ndarray  #: joint velocities [rad/s]
+    tau: np.ndarray  #: torques applied during the last control period [N m]
+
+
+@dataclass(frozen=True)
+class BallTruth:
+    stamp_ns: int
+    ball_id: int
+    p_WB: np.ndarray  #: centre position [m], W
+    v_WB: np.ndarray  #: linear velocity [m/s], W
+    w_WB: np.ndarray  #: angular velocity [rad/s], W
+    in_play: bool  #: served and not yet decided by the referee
+
+
+@dataclass(frozen=True)
+class Frame:
+    camera: str
+    stamp_ns: int  #: simulation time of the rendered state (capture time)
+    seq: int  #: frame number, the same for all cameras of one frame set
+    image: np.ndarray  #: (height, width, 3) uint8 RGB
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """Pinhole model of one camera in OpenCV conventions: x_px ~ K (R_CW p_W + t_CW), zero distortion."""
+
+    camera: str
+    width: int
+    height: int
+    K: np.ndarray  #: (3, 3) intrinsics [px]
+    dist: np.ndarray  #: (5,) distortion (k1, k2, p1, p2, k3), zero for the simulated cameras
+    R_CW: np.ndarray  #: (3, 3) rotation world -> camera (x right, y down, z forward)
+    t_CW: np.ndarray  #: (3,) translation [m]: world origin in the camera frame
+
+
+@dataclass(frozen=True)
+class StepResult:
+    outcomes: list[Outcome]
+    frames: list[Frame]
+
+
+class SimWorld:
+    """The MuJoCo world with arm, ball, launcher, referee and cameras."""
+
+    def __init__(self, config: WorldConfig, seed: int) -> None:
+        self.config = config
+        self.model = mujoco.MjModel.from_xml_path(str(config.scene_path))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._physics_step_ns = round(m.opt.timestep * 1e9)
+        if config.control_period_ns % self._physics_step_ns:
+            raise ValueError(f"control period {config.control_period_ns} ns is not a multiple of the physics "
+                             f"step {self._physics_step_ns} ns")
+        self._substeps = config.control_period_ns // self._physics_step_ns
+        set_magnus(m, config.magnus)
+        m.body("launcher").pos[:] = config.launcher.p_mouth_W
+        self._arm_qpos = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
+        self._arm_dof = np.array([m.joint(j).dofadr[0] for j in ARM_JOINTS])
+        ball = m.joint("ball_free")
+        self._ball_qpos, self._ball_dof = int(ball.qposadr[0]), int(ball.dofadr[0])
+        self._ball_geom = m.geom("ball").id
+        self.tau_max = m.actuator_ctrlrange[:, 1].copy()
+        self._geom_names = [m.geom(i).name for i in range(m.ngeom)]
+        self.launcher = Launcher(config.scene_path, config.launcher, np.random.default_rng(seed), config.magnus)
+        self.referee = Referee(config.referee_timeout_ns, ARM_COLLISION_GEOMS)
+        for name in config.cameras.names:
+            if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
+                raise ValueError(f"scene has no camera named {name!r}")
+        self._renderer: mujoco.Renderer | None = None
+        self.reset()
+
+    # ---- state ---------------------------------------------------------------------------------------
+    @property
+    def time_ns(self) -> int:
+        return self._steps * self._physics_step_ns
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Time back to zero, arm at `q` (default: the configured posture) at rest, ball parked."""
+        mujoco.mj_resetData(self.model, self.data)
+        self._steps = 0
+        self._ball_id = 0
+        self._in_play = False
+        self._collect_at_ns: int | None = None
+        self._tau_applied = np.zeros(7)
+        self._next_frame = 0
+        self.data.qpos[self._arm_qpos] = self.config.q_initial if q is None else q
+        self._park_ball()
+        mujoco.mj_forward(self.model, self.data)
+
+    def arm_state(self) -> ArmState:
+        d = self.data
+        return ArmState(self.time_ns, d.qpos[self._arm_qpos].copy(), d.qvel[self._arm_dof].copy(),
+                        self._tau_applied.copy())
+
+    def ball_truth(self) -> BallTruth:
+        d = self.data
+        p = d.qpos[self._ball_qpos:self._ball_qpos + 3].copy()
+        v = d.qvel[self._ball_dof:self._ball_dof + 3].copy()
+        w = d.qvel[self._ball_dof + 3:self._ball_dof + 6].copy()
+        return BallTruth(self.time_ns, self._ball_id, p, v, w, self._in_play)
+
+    # ---- serving -------------------------------------------------------------------------------------
+    def serve(self, state: BallState | None = None) -> tuple[int, Aim | None]:
+        """Put a new ball in play: `state`, or a draw of the launcher protocol. Returns its id and aim."""
+        aim = None
+        if state is None:
+            state, aim = self.launcher.draw()
+        self._ball_id += 1
+        self._set_ball(state.p_WB, state.v_WB, state.w_WB)
+        self._in_play = True
+        self._collect_at_ns = None
+        self.referee.start(self._ball_id, self.time_ns)
+        mujoco.mj_forward(self.model, self.data)
+        return self._ball_id, aim
+
+    def _set_ball(self, p, v, w) -> None:
+        d = self.data
+        d.qpos[self._ball_qpos:self._ball_qpos + 3] = p
+        d.qpos[self._ball_qpos + 3:self._ball_qpos + 7] = (1.0, 0.0, 0.0, 0.0)
+        d.qvel[self._ball_dof:self._ball_dof + 3] = v
+        d.qvel[self._ball_dof + 3:self._ball_dof + 6] = w
+
+    def _park_ball(self) -> None:
+        self._set_ball(P_BALL_PARKED_W, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    # ---- stepping ------------------------------------------------------------------------------------
+    def step(self, tau: np.ndarray) -> StepResult:
+        """Apply joint torques `tau` [N m] (clamped to the actuator limits) for one control period."""
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+            raise ValueError(f"tau must be 7 finite torques [N m], got {tau!r}")
+        self._tau_applied = np.clip(tau, -self.tau_max, self.tau_max)
+        self.data.ctrl[:] = self._tau_applied
+        outcomes: list[Outcome] = []
+        frames: list[Frame] = []
+        for _ in range(self._substeps):
+            mujoco.mj_step(self.model, self.data)
+            self._steps += 1
+            if self._in_play or self.referee.active:
+                outcome = self.referee.update(self.time_ns, *self._ball_pv(), self.ball_contacts())
+                if outcome is not None:
+                    outcomes.append(outcome)
+                    self._in_play = False
+                    self._collect_at_ns = self.time_ns + COLLECT_AFTER_NS
+            if self._collect_at_ns is not None and self.time_ns >= self._collect_at_ns:
+                self._collect_at_ns = None
+                self._park_ball()
+            if self.config.render and self.time_ns >= self._frame_time_ns(self._next_frame):
+                frames.extend(self._render_frame_set())
+        return StepResult(outcomes, frames)
+
+    def _ball_pv(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self.data
+        return d.qpos[self._ball_qpos:self._ball_qpos + 3], d.qvel[self._ball_dof:self._ball_dof + 3]
+
+    def ball_contacts(self) -> frozenset[str]:
+        """Names of the geoms the ball touches now."""
+        d = self.data
+        names = set()
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.geom1 == self._ball_geom:
+                names.add(self._geom_names[c.geom2])
+            elif c.geom2 == self._ball_geom:
+                names.add(self._geom_names[c.geom1])
+        return frozenset(names)
+
+    # ---- cameras -------------------------------------------------------------------------------------
+    def _frame_time_ns(self, k: int) -> int:
+        """Nominal capture time of frame k: k / fps seconds, rounded up to whole nanoseconds."""
+        return -(-k * 1_000_000_000 // self.config.cameras.fps)
+
+    def _render_frame_set(self) -> list[Frame]:
+        seq = self._next_frame
+        self._next_frame += 1
+        return [Frame(name, self.time_ns, seq, self.render(name)) for name in self.config.cameras.names]
+
+    def render(self, camera: str, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """RGB image (height, width, 3) of the current state seen by `camera`."""
+        cams = self.config.cameras
+        width, height = width or cams.width, height or cams.height
+        r = self._renderer
+        if r is None or (r.width, r.height) != (width, height):
+            if r is not None:
+                r.close()
+            r = self._renderer = mujoco.Renderer(self.model, height, width)
+        r.update_scene(self.data, camera=camera)
+        return r.render()
+
+    def calibration(self, camera: str) -> CameraCalibration:
+        """Intrinsics and extrinsics of `camera` at the configured resolution, OpenCV conventions."""
+        m, d = self.model, self.data
+        cam = m.camera(camera)
+        w, h = self.config.cameras.width, self.config.cameras.height
+        f = 0.5 * h / np.tan(0.5 * np.deg2rad(cam.fovy[0]))
+        # MuJoCo's image plane spans [0, w] x [0, h]; OpenCV puts pixel centres on integers.
+        K = np.array([[f, 0.0, 0.5 * w - 0.5], [0.0, f, 0.5 * h - 0.5], [0.0, 0.0, 1.0]])
+        R_WC = d.cam_xmat[cam.id].reshape(3, 3)  # MuJoCo camera axes: x right, y up, z backward
+        R_CW = np.diag([1.0, -1.0, -1.0]) @ R_WC.T
+        t_CW = -R_CW @ d.cam_xpos[cam.id]
+        return CameraCalibration(camera, w, h, K, np.zeros(5), R_CW, t_CW)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

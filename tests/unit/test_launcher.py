@@ -1,0 +1,90 @@
+"""The launcher protocol and the serve file format."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sim_bridge.launcher import BallState, Launcher, LauncherConfig, load_serve_file, write_serve_file
+from sim_bridge.world import DEFAULT_SCENE
+
+
+def test_same_seed_same_serves_and_aims_are_met():
+    a = Launcher(DEFAULT_SCENE, LauncherConfig(), np.random.default_rng(3))
+    b = Launcher(DEFAULT_SCENE, LauncherConfig(), np.random.default_rng(3))
+    for _ in range(5):
+        (sa, aim), (sb, _) = a.draw(), b.draw()
+        assert sa == sb
+        assert math.dist(aim.bounce_W, aim.bounce_target_W) < 1e-3
+        assert abs(aim.net_crossing_z - aim.net_height) < 1e-3
+        assert 0.0 <= aim.bounce_target_W[0] <= 0.7 and -1.31 <= aim.bounce_target_W[1] <= -0.07
+        speed = float(np.linalg.norm(sa.v_WB))
+        assert 3.0 < speed < 12.0  # the RL ball gun's speeds are about 6 m/s
+
+
+def _write(tmp_path, serves):
+    path = tmp_path / "serves.json"
+    path.write_text(json.dumps({"format": "tt-serves", "version": 1, "serves": serves}))
+    return path
+
+
+GOOD = {"p_WB": [0.0, 1.62, 0.1], "v_WB": [0.5, -5.0, 2.5], "w_WB": [0, 0, 0]}
+
+
+def test_round_trip(tmp_path):
+    states = [BallState((0.0, 1.62, 0.1), (0.5, -5.0, 2.5), (1.0, 0.0, 0.0)), BallState((0.1, 1.7, 0.2), (0, -4, 3))]
+    write_serve_file(tmp_path / "s.json", states)
+    assert load_serve_file(tmp_path / "s.json") == states
+
+
+def test_spin_is_optional(tmp_path):
+    (state,) = load_serve_file(_write(tmp_path, [{"p_WB": [0, 1.6, 0.1], "v_WB": [0, -5, 2]}]))
+    assert state.w_WB == (0.0, 0.0, 0.0)
+
+
+def test_missing_field_names_the_record(tmp_path):
+    path = _write(tmp_path, [GOOD, {"p_WB": [0, 1.6, 0.1]}])
+    with pytest.raises(ValueError, match=r"serves\[1\]: missing field 'v_WB'"):
+        load_serve_file(path)
+
+
+def test_nan_is_refused(tmp_path):
+    path = tmp_path / "serves.json"
+    path.write_text('{"format": "tt-serves", "version": 1, "serves": [{"p_WB": [0, 1.6, 0.1], "v_WB": [NaN, -5, 2]}]}')
+    with pytest.raises(ValueError, match=r"serves\[0\]: field 'v_WB' has a non-finite value nan"):
+        load_serve_file(path)
+
+
+def test_infinite_value_names_the_record(tmp_path):
+    path = _write(tmp_path, [GOOD, GOOD, {"p_WB": [0, 1.6, 0.1], "v_WB": [1e400, -5, 2]}])
+    with pytest.raises(ValueError, match=r"serves\[2\]: field 'v_WB' has a non-finite value"):
+        load_serve_file(path)
+
+
+def test_start_inside_the_table_names_the_record(tmp_path):
+    path = _write(tmp_path, [GOOD, {"p_WB": [0.2, -0.5, 0.01], "v_WB": [0, -5, 2]}])
+    with pytest.raises(ValueError, match=r"serves\[1\]: start position .* is inside the table"):
+        load_serve_file(path)
+
+
+@pytest.mark.parametrize("record,message", [
+    ({"p_WB": [0, 1.6], "v_WB": [0, -5, 2]}, "list of 3 numbers"),
+    ({"p_WB": [0, 1.6, "a"], "v_WB": [0, -5, 2]}, "must hold numbers"),
+    ({"p_WB": [0, 0.0, 0.1], "v_WB": [0, -5, 2]}, "inside the net"),
+    ({"p_WB": [0, 3.0, -0.9], "v_WB": [0, -5, 2]}, "below the floor"),
+    ([1, 2, 3], "must be a map"),
+])
+def test_other_bad_records(tmp_path, record, message):
+    with pytest.raises(ValueError, match=message):
+        load_serve_file(_write(tmp_path, [record]))
+
+
+def test_wrong_format_and_bad_json(tmp_path):
+    path = tmp_path / "x.json"
+    path.write_text('{"format": "other", "version": 1, "serves": []}')
+    with pytest.raises(ValueError, match="format 'tt-serves'"):
+        load_serve_file(path)
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_serve_file(path)
