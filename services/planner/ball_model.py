@@ -1,0 +1,632 @@
+# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (DESIGN.md 5)
+"""Ball flight and table-bounce model in the world frame W: the one model the planner uses.
+
+Both the estimator (process model and its Jacobian) and the goal solver (shooting) fly the ball through
+this module, so that what the planner predicts and what it aims for agree by construction.
+
+Frame W (DESIGN.md section 5): origin at the centre of the playing surface, z = 0 on the surface, z up,
+y from the robot's end (y < 0) to the opponent's end (y > 0), x to the robot's right. All positions
+are of the ball centre, in metres; velocities in m/s; times in seconds.
+
+Model:
+
+- flight: ``a = -g e_z - k_D |v| v + k_M (w x v)`` with ``k_D = rho C_D A / (2 m)`` [1/m] and an
+  optional lumped Magnus term (``k_M`` [-], spin ``w`` [rad/s] constant during the flight);
+- table: when the centre reaches ``z = r`` over the table with ``v_z < 0``, the RL "no-spin" contact
+  ``v_x <- c_x v_x, v_y <- c_y v_y, v_z <- -e_n v_z`` (reference/table_tennis.md 2.2) at the contact
+  instant, found inside the integration step by Newton on the sub-step length (to ~1e-12 m);
+- the net and the floor are not obstacles in the flight: the net is reported (crossing height), the
+  floor only ends predictions.
+
+Integration is classical RK4 with a fixed step (``params.dt``, 2 ms). The single-ball integrator works
+on Python floats, not numpy: for one ball it measured about 13x faster (2 us against 26 us per step),
+which is what keeps a 1 s prediction at about 1 ms. ``acceleration`` is the vectorised numpy form of
+the same law for callers with many velocities at once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+__all__ = [
+    "BallModelParams",
+    "Bounce",
+    "NetCrossing",
+    "PlaneCrossing",
+    "Trajectory",
+    "acceleration",
+    "acceleration_jacobian",
+    "bounce_velocity",
+    "find_bounce",
+    "find_net_crossing",
+    "fly_outgoing",
+    "predict_plane_crossing",
+    "predict_trajectory",
+    "propagate",
+    "propagate_with_jacobian",
+]
+
+_State = tuple[float, float, float, float, float, float]  # (p_WB [m], v_WB [m/s]) as floats
+
+# A ball whose centre is at most this far below z = r over the table while moving down is treated as
+# touching it now (bounced at once). Estimates carry mm of noise; without this a noisy state just below
+# the surface would fall through the table.
+_PENETRATION_TOL = 0.01  # [m]
+_EVENT_TOL = 1e-12  # [m] accuracy of contact and plane-crossing instants, as position error
+_NEWTON_ITERS = 8
+
+
+@dataclass(frozen=True)
+class BallModelParams:
+    """Physical constants of ball, air and table, and the integration step.
+
+    Defaults: ITTF ball and table, C_D 0.5 at rho 1.2 (k_D = 0.1396 1/m, RL's 0.1414), RL's table
+    restitution 0.88 and tangential multipliers rounded to 0.7 (reference/table_tennis.md 2.2, 3.3).
+    """
+
+    g: float = 9.81  # gravity [m/s^2], along -z_W
+    ball_radius: float = 0.02  # [m]
+    ball_mass: float = 0.0027  # [kg]
+    air_density: float = 1.2  # rho [kg/m^3]
+    drag_coeff: float = 0.5  # C_D [-]
+    magnus_coeff: float = 0.0  # k_M [-]: a_M = k_M (w x v), w [rad/s]; RL's Clift is 0.001
+    table_restitution: float = 0.88  # e_n [-]: v_z <- -e_n v_z at a table contact
+    table_tangential_x: float = 0.7  # [-]: v_x <- c_x v_x at a table contact
+    table_tangential_y: float = 0.7  # [-]: v_y <- c_y v_y at a table contact
+    table_length: float = 2.74  # along y_W [m]
+    table_width: float = 1.525  # along x_W [m]
+    net_height: float = 0.1525  # net top above the playing surface [m]
+    net_overhang: float = 0.1525  # post outside limit beyond each side line [m]
+    floor_z: float = -0.76  # floor height in W [m]; ends predictions
+    dt: float = 0.002  # fixed RK4 step [s]
+
+    def __post_init__(self) -> None:
+        positive = ("g", "ball_radius", "ball_mass", "air_density", "table_length", "table_width", "dt")
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"BallModelParams.{name} must be > 0, got {getattr(self, name)}")
+        if self.drag_coeff < 0.0:
+            raise ValueError("BallModelParams.drag_coeff must be >= 0")
+        for name in ("table_restitution", "table_tangential_x", "table_tangential_y"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"BallModelParams.{name} must be in [0, 1]")
+
+    @property
+    def drag_k(self) -> float:
+        """Lumped drag k_D = rho C_D A / (2 m) [1/m]; the drag acceleration is -k_D |v| v."""
+        area = math.pi * self.ball_radius**2
+        return self.air_density * self.drag_coeff * area / (2.0 * self.ball_mass)
+
+    @property
+    def terminal_speed(self) -> float:
+        """Speed [m/s] at which drag balances gravity, sqrt(2 m g / (rho C_D A)); inf without drag."""
+        k = self.drag_k
+        return math.inf if k == 0.0 else math.sqrt(self.g / k)
+
+    @property
+    def half_length(self) -> float:
+        """Half the table length [m]: the table spans |y_W| <= half_length."""
+        return 0.5 * self.table_length
+
+    @property
+    def half_width(self) -> float:
+        """Half the table width [m]: the table spans |x_W| <= half_width."""
+        return 0.5 * self.table_width
+
+
+@dataclass(frozen=True)
+class PlaneCrossing:
+    """Ball centre crossing a plane y_W = const: time t [s], position p_WB [m], velocity v_WB [m/s]."""
+
+    t: float
+    p_WB: np.ndarray
+    v_WB: np.ndarray
+    n_bounces: int  # table contacts between the start state and the crossing
+
+
+@dataclass(frozen=True)
+class NetCrossing:
+    """Outgoing ball at the net plane y_W = 0 (moving toward +y)."""
+
+    t: float  # [s]
+    p_WB: np.ndarray  # ball centre [m]; p_WB[2] is the net-crossing height of the centre
+    v_WB: np.ndarray  # [m/s]
+    clearance: float  # ball bottom above the net top [m]; > 0 means it passes over the net height
+    within_net_span: bool  # |x| within the net including the post overhang
+    n_bounces: int  # table contacts before the crossing (a good return has 0)
+
+    @property
+    def clears_net(self) -> bool:
+        """True if the ball passes over the net (not through it, not around the posts)."""
+        return self.within_net_span and self.clearance > 0.0
+
+
+@dataclass(frozen=True)
+class Bounce:
+    """A table contact: centre position at contact p_WB [m] (z = r), velocities before/after [m/s]."""
+
+    t: float  # [s]
+    p_WB: np.ndarray
+    v_in_WB: np.ndarray
+    v_out_WB: np.ndarray
+
+    @property
+    def on_opponent_court(self) -> bool:
+        """True if the contact is on the opponent's half (y_W > 0)."""
+        return bool(self.p_WB[1] > 0.0)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Sampled flight: times t [s] (N,), ball centre p_WB [m] (N, 3), velocity v_WB [m/s] (N, 3)."""
+
+    t: np.ndarray
+    p_WB: np.ndarray
+    v_WB: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Contact:
+    tau: float  # contact instant inside the step [s]
+    s_in: _State  # state at contact, before the velocity reset
+    s_out: _State  # state at contact, after the velocity reset
+
+
+class _Flight:
+    """RK4 on floats for one ball with the table contact; built once per call from params and spin."""
+
+    def __init__(self, params: BallModelParams, spin_W: ArrayLike | None, table: bool = True):
+        self.params = params
+        self.g = params.g
+        self.kd = params.drag_k
+        self.r = params.ball_radius
+        self.h = params.dt
+        self.table = table
+        self.hx = params.half_width
+        self.hy = params.half_length
+        self.cx = params.table_tangential_x
+        self.cy = params.table_tangential_y
+        self.en = params.table_restitution
+        if spin_W is None or params.magnus_coeff == 0.0:
+            self.mag = False
+            self.mw = (0.0, 0.0, 0.0)
+        else:
+            w = np.asarray(spin_W, dtype=float).reshape(3)
+            self.mag = bool(np.any(w != 0.0))
+            km = params.magnus_coeff
+            self.mw = (km * float(w[0]), km * float(w[1]), km * float(w[2]))
+
+    # -- the law ---------------------------------------------------------------------------------
+    def acc(self, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
+        c = -self.kd * math.sqrt(vx * vx + vy * vy + vz * vz)
+        ax, ay, az = c * vx, c * vy, c * vz - self.g
+        if self.mag:
+            wx, wy, wz = self.mw
+            ax += wy * vz - wz * vy
+            ay += wz * vx - wx * vz
+            az += wx * vy - wy * vx
+        return ax, ay, az
+
+    def rk4(self, s: _State, h: float) -> _State:
+        """One RK4 step of length h [s] of free flight (no contact)."""
+        px, py, pz, vx, vy, vz = s
+        a1x, a1y, a1z = self.acc(vx, vy, vz)
+        hh = 0.5 * h
+        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
+        a2x, a2y, a2z = self.acc(v2x, v2y, v2z)
+        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
+        a3x, a3y, a3z = self.acc(v3x, v3y, v3z)
+        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
+        a4x, a4y, a4z = self.acc(v4x, v4y, v4z)
+        h6 = h / 6.0
+        return (
+            px + h6 * (vx + 2.0 * (v2x + v3x) + v4x),
+            py + h6 * (vy + 2.0 * (v2y + v3y) + v4y),
+            pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z),
+            vx + h6 * (a1x + 2.0 * (a2x + a3x) + a4x),
+            vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y),
+            vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z),
+        )
+
+    def over_table(self, s: _State) -> bool:
+        return abs(s[0]) <= self.hx and abs(s[1]) <= self.hy
+
+    def bounce(self, s: _State) -> _State:
+        return (s[0], s[1], s[2], self.cx * s[3], self.cy * s[4], -self.en * s[5])
+
+    # -- stepping with the contact ---------------------------------------------------------------
+    def plane_time(self, s: _State, s1: _State, h: float, idx: int, level: float, with_contact: bool) -> float:
+        """Instant tau in [0, h] at which coordinate idx (0..2) of the flight from s equals level.
+
+        Newton on the sub-step length, each iterate re-integrated from s with the same RK4, so the
+        returned instant is consistent with the integrator (position error ~1e-12 m) and smooth in s.
+        """
+        g0, g1 = s[idx] - level, s1[idx] - level
+        tau = h * g0 / (g0 - g1) if g0 != g1 else 0.5 * h
+        for _ in range(_NEWTON_ITERS):
+            st = self.step(s, tau)[0] if with_contact else self.rk4(s, tau)
+            gt = st[idx] - level
+            if abs(gt) < _EVENT_TOL:
+                break
+            rate = st[3 + idx]
+            if rate == 0.0:
+                break
+            tau = min(max(tau - gt / rate, 0.0), h)
+        return tau
+
+    def step(self, s: _State, h: float) -> tuple[_State, _Contact | None]:
+        """Advance by h [s] with at most one table contact (a 2 ms step cannot hold two)."""
+        if not self.table or h <= 0.0:
+            return (self.rk4(s, h) if h > 0.0 else s), None
+        r = self.r
+        if s[5] < 0.0 and r - _PENETRATION_TOL < s[2] < r and self.over_table(s):
+            sb = self.bounce(s)
+            return self.rk4(sb, h), _Contact(0.0, s, sb)
+        s1 = self.rk4(s, h)
+        if s[2] >= r > s1[2]:
+            tau = self.plane_time(s, s1, h, 2, r, with_contact=False)
+            sc = self.rk4(s, tau)
+            if self.over_table(sc):
+                sb = self.bounce(sc)
+                return self.rk4(sb, h - tau), _Contact(tau, sc, sb)
+        return s1, None
+
+    # -- Jacobians -------------------------------------------------------------------------------
+    def acc_jac(self, vx: float, vy: float, vz: float) -> np.ndarray:
+        v = np.array([vx, vy, vz])
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        J = np.zeros((3, 3))
+        if speed > 1e-12 and self.kd != 0.0:
+            J -= self.kd * (speed * np.eye(3) + np.outer(v, v) / speed)
+        if self.mag:
+            wx, wy, wz = self.mw
+            J += np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+        return J
+
+    def rk4_jac(self, s: _State, h: float) -> tuple[_State, np.ndarray]:
+        """RK4 step and its exact derivative d s1 / d s (6x6), from the same stage velocities."""
+        s1 = self.rk4(s, h)
+        vx, vy, vz = s[3], s[4], s[5]
+        hh = 0.5 * h
+        a1 = self.acc(vx, vy, vz)
+        v2 = (vx + hh * a1[0], vy + hh * a1[1], vz + hh * a1[2])
+        a2 = self.acc(*v2)
+        v3 = (vx + hh * a2[0], vy + hh * a2[1], vz + hh * a2[2])
+        a3 = self.acc(*v3)
+        v4 = (vx + h * a3[0], vy + h * a3[1], vz + h * a3[2])
+        J1, J2, J3, J4 = self.acc_jac(vx, vy, vz), self.acc_jac(*v2), self.acc_jac(*v3), self.acc_jac(*v4)
+        eye = np.eye(3)
+        d2 = eye + hh * J1
+        d3 = eye + hh * (J2 @ d2)
+        d4 = eye + h * (J3 @ d3)
+        M = np.eye(6)
+        M[0:3, 3:6] = (h / 6.0) * (eye + 2.0 * (d2 + d3) + d4)
+        M[3:6, 3:6] = eye + (h / 6.0) * (J1 + 2.0 * (J2 @ d2 + J3 @ d3) + J4 @ d4)
+        return s1, M
+
+    def saltation(self, s_in: _State, s_out: _State) -> np.ndarray:
+        """Jacobian of the contact map including the dependence of the contact instant on the state.
+
+        Xi = DR + (f+ - DR f-) grad(g)^T / (grad(g)^T f-) with guard g = z - r, reset DR =
+        diag(1, 1, 1, c_x, c_y, -e_n), f = (v, a(v)) before (-) and after (+) the contact.
+        """
+        DR = np.diag([1.0, 1.0, 1.0, self.cx, self.cy, -self.en])
+        f_minus = np.array([*s_in[3:6], *self.acc(*s_in[3:6])])
+        f_plus = np.array([*s_out[3:6], *self.acc(*s_out[3:6])])
+        Xi = DR.copy()
+        Xi[:, 2] += (f_plus - DR @ f_minus) / s_in[5]
+        return Xi
+
+    def step_jac(self, s: _State, h: float) -> tuple[_State, np.ndarray, _Contact | None]:
+        """step() with the 6x6 derivative of the step map, through a contact by the saltation matrix."""
+        s1, c = self.step(s, h)
+        if c is None:
+            return s1, self.rk4_jac(s, h)[1], None
+        if c.tau == 0.0:  # already touching: the reset is applied at once, no timing sensitivity
+            DR = np.diag([1.0, 1.0, 1.0, self.cx, self.cy, -self.en])
+            s1, M2 = self.rk4_jac(c.s_out, h)
+            return s1, M2 @ DR, c
+        _, M1 = self.rk4_jac(s, c.tau)
+        s1, M2 = self.rk4_jac(c.s_out, h - c.tau)
+        return s1, M2 @ self.saltation(c.s_in, c.s_out) @ M1, c
+
+
+def _state(p_WB: ArrayLike, v_WB: ArrayLike) -> _State:
+    p = np.asarray(p_WB, dtype=float).reshape(3)
+    v = np.asarray(v_WB, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        raise ValueError("ball state must be finite")
+    return (float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2]))
+
+
+def _pv(s: _State) -> tuple[np.ndarray, np.ndarray]:
+    return np.array(s[0:3]), np.array(s[3:6])
+
+
+def _n_steps(duration: float, h: float) -> tuple[int, float]:
+    """Full steps and remainder [s] for a duration, robust to duration being a float multiple of h."""
+    n = math.floor(duration / h + 1e-9)
+    rem = duration - n * h
+    return n, (rem if rem > 1e-12 else 0.0)
+
+
+_DEFAULT = BallModelParams()
+
+
+def acceleration(v_WB: ArrayLike, params: BallModelParams = _DEFAULT, spin_W: ArrayLike | None = None) -> np.ndarray:
+    """Ball acceleration [m/s^2] in W for velocities v_WB [m/s] of shape (..., 3) (vectorised).
+
+    a = -g e_z - k_D |v| v + k_M (w x v): gravity, quadratic drag, optional lumped Magnus with spin
+    spin_W [rad/s] in W.
+    """
+    v = np.asarray(v_WB, dtype=float)
+    speed = np.linalg.norm(v, axis=-1, keepdims=True)
+    a = -params.drag_k * speed * v
+    a[..., 2] -= params.g
+    if spin_W is not None and params.magnus_coeff != 0.0:
+        a = a + params.magnus_coeff * np.cross(np.asarray(spin_W, dtype=float), v)
+    return a
+
+
+def acceleration_jacobian(
+    v_WB: ArrayLike, params: BallModelParams = _DEFAULT, spin_W: ArrayLike | None = None
+) -> np.ndarray:
+    """d a / d v (3x3) [1/s] at one velocity v_WB [m/s]: drag -k_D (|v| I + v v^T / |v|) + Magnus."""
+    v = np.asarray(v_WB, dtype=float).reshape(3)
+    return _Flight(params, spin_W).acc_jac(float(v[0]), float(v[1]), float(v[2]))
+
+
+def bounce_velocity(v_WB: ArrayLike, params: BallModelParams = _DEFAULT) -> np.ndarray:
+    """Velocity [m/s] just after a table contact, given the one just before (RL no-spin model)."""
+    v = np.asarray(v_WB, dtype=float)
+    return v * np.array([params.table_tangential_x, params.table_tangential_y, -params.table_restitution])
+
+
+def propagate(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    duration: float,
+    params: BallModelParams = _DEFAULT,
+    spin_W: ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Fly the ball for duration [s] >= 0 with table contacts.
+
+    Returns (p_WB [m], v_WB [m/s], bounces): the end state and the ball-centre positions [m] of the
+    table contacts on the way, in order. Fixed steps of params.dt, then one shorter step for the
+    remainder, so the result does not depend on how a caller splits the time (up to rounding).
+    """
+    if duration < 0.0:
+        raise ValueError("duration must be >= 0")
+    fl = _Flight(params, spin_W)
+    s = _state(p_WB, v_WB)
+    n, rem = _n_steps(duration, fl.h)
+    bounces: list[np.ndarray] = []
+    for h in [fl.h] * n + ([rem] if rem else []):
+        s, c = fl.step(s, h)
+        if c is not None:
+            bounces.append(np.array(c.s_in[0:3]))
+    p, v = _pv(s)
+    return p, v, bounces
+
+
+def propagate_with_jacobian(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    duration: float,
+    params: BallModelParams = _DEFAULT,
+    spin_W: ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """propagate() plus the state-transition Jacobian Phi = d(p, v)_end / d(p, v)_start (6x6).
+
+    Returns (p_WB [m], v_WB [m/s], Phi, bounces). Phi is the exact derivative of the discrete RK4 map
+    (variational equations on the RK4 stages), carried through a table contact by the saltation
+    matrix, so an EKF can map its covariance across a bounce.
+    """
+    if duration < 0.0:
+        raise ValueError("duration must be >= 0")
+    fl = _Flight(params, spin_W)
+    s = _state(p_WB, v_WB)
+    n, rem = _n_steps(duration, fl.h)
+    Phi = np.eye(6)
+    bounces: list[np.ndarray] = []
+    for h in [fl.h] * n + ([rem] if rem else []):
+        s, M, c = fl.step_jac(s, h)
+        Phi = M @ Phi
+        if c is not None:
+            bounces.append(np.array(c.s_in[0:3]))
+    p, v = _pv(s)
+    return p, v, Phi, bounces
+
+
+def predict_trajectory(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    t0: float,
+    t_end: float,
+    dt: float,
+    params: BallModelParams = _DEFAULT,
+    spin_W: ArrayLike | None = None,
+) -> Trajectory:
+    """Samples of the flight at t0, t0 + dt, ... <= t_end [s], from the state (p_WB, v_WB) at t0.
+
+    The integration grid is params.dt from t0 whatever the sampling dt; a sample between grid points
+    is a partial step from the grid point before it, so samples equal propagate() to the same time.
+    """
+    if dt <= 0.0 or t_end < t0:
+        raise ValueError("need dt > 0 and t_end >= t0")
+    fl = _Flight(params, spin_W)
+    s = _state(p_WB, v_WB)
+    n_samples = math.floor((t_end - t0) / dt + 1e-9) + 1
+    ts = t0 + dt * np.arange(n_samples)
+    out = np.empty((n_samples, 6))
+    grid_k = 0  # s is the state at t0 + grid_k * h
+    for i, t in enumerate(ts):
+        elapsed = t - t0
+        n, rem = _n_steps(elapsed, fl.h)
+        while grid_k < n:
+            s, _ = fl.step(s, fl.h)
+            grid_k += 1
+        out[i] = fl.step(s, rem)[0] if rem else s
+    return Trajectory(t=ts, p_WB=out[:, 0:3].copy(), v_WB=out[:, 3:6].copy())
+
+
+def predict_plane_crossing(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    t: float,
+    y_plane: float,
+    after_bounce: bool = True,
+    params: BallModelParams = _DEFAULT,
+    t_max: float = 2.0,
+    spin_W: ArrayLike | None = None,
+) -> PlaneCrossing | None:
+    """When and where the incoming ball's centre crosses y_W = y_plane [m] moving toward the robot.
+
+    The state (p_WB [m], v_WB [m/s]) is at time t [s]. With after_bounce, only a crossing after a table
+    contact on the robot's court (y_W < 0) counts: that is the ball the robot should hit. Returns None
+    if no such crossing happens within t_max [s] or before the ball falls to the floor.
+    """
+    fl = _Flight(params, spin_W)
+    s = _state(p_WB, v_WB)
+    floor = params.floor_z + params.ball_radius
+    need_bounce = after_bounce
+    bounces = 0
+    elapsed = 0.0
+    h = fl.h
+    for _ in range(math.ceil(t_max / h)):
+        s1, c = fl.step(s, h)
+        crossing = s[1] > y_plane >= s1[1]
+        if crossing:
+            tau = fl.plane_time(s, s1, h, 1, y_plane, with_contact=True)
+            sc, c_before = fl.step(s, tau)
+            n_before = bounces + (c_before is not None)
+            robot_bounce = c_before is not None and c_before.s_in[1] < 0.0
+            if sc[4] < 0.0 and (not need_bounce or robot_bounce):
+                p, v = _pv(sc)
+                return PlaneCrossing(t=t + elapsed + tau, p_WB=p, v_WB=v, n_bounces=n_before)
+        if c is not None:
+            bounces += 1
+            if c.s_in[1] < 0.0:
+                need_bounce = False
+        s = s1
+        elapsed += h
+        if s[2] < floor:
+            return None
+        if not fl.mag and s[1] < y_plane and s[4] <= 0.0 and not need_bounce:
+            return None  # past the plane and still receding from it: without spin v_y cannot turn
+    return None
+
+
+def _outgoing(
+    fl: _Flight, s: _State, t_max: float, want_net: bool = True
+) -> tuple[tuple[float, _State, int] | None, tuple[float, _Contact] | None]:
+    """Fly an outgoing ball: (net crossing (t, state, bounces before), first descent to z = r).
+
+    With fl.table the second item is the first table contact; without it, the first descending
+    crossing of the plane z = r anywhere (a smooth function of the start state, for shooting).
+    Stops when both are found (or only the second, without want_net), at the floor, or at t_max [s].
+    """
+    h = fl.h
+    r = fl.r
+    floor = fl.params.floor_z + r
+    net = None
+    land = None
+    bounces = 0
+    elapsed = 0.0
+    for _ in range(math.ceil(t_max / h)):
+        s1, c = fl.step(s, h)
+        if net is None and s[1] < 0.0 <= s1[1]:
+            tau = fl.plane_time(s, s1, h, 1, 0.0, with_contact=True)
+            sc, cb = fl.step(s, tau)
+            net = (elapsed + tau, sc, bounces + (cb is not None))
+        if land is None:
+            if c is not None:
+                land = (elapsed + c.tau, c)
+            elif not fl.table and s[2] >= r > s1[2]:
+                tau = fl.plane_time(s, s1, h, 2, r, with_contact=False)
+                sc = fl.rk4(s, tau)
+                land = (elapsed + tau, _Contact(tau, sc, fl.bounce(sc)))
+        bounces += c is not None
+        s = s1
+        elapsed += h
+        if land is not None and (net is not None or not want_net):
+            break
+        if s1[2] < floor:
+            break
+    return net, land
+
+
+def _net_crossing(net: tuple[float, _State, int], t: float, params: BallModelParams) -> NetCrossing:
+    tn, sc, nb = net
+    p, v = _pv(sc)
+    return NetCrossing(
+        t=t + tn,
+        p_WB=p,
+        v_WB=v,
+        clearance=float(p[2] - params.ball_radius - params.net_height),
+        within_net_span=bool(abs(p[0]) <= params.half_width + params.net_overhang),
+        n_bounces=nb,
+    )
+
+
+def _bounce(land: tuple[float, _Contact], t: float) -> Bounce:
+    tl, c = land
+    return Bounce(t=t + tl, p_WB=np.array(c.s_in[0:3]), v_in_WB=np.array(c.s_in[3:6]), v_out_WB=np.array(c.s_out[3:6]))
+
+
+def fly_outgoing(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    t: float = 0.0,
+    params: BallModelParams = _DEFAULT,
+    t_max: float = 2.0,
+    spin_W: ArrayLike | None = None,
+    table: bool = True,
+) -> tuple[NetCrossing | None, Bounce | None]:
+    """Net crossing and first bounce of an outgoing ball in one flight, from a state at time t [s].
+
+    With table=False the ball flies through the table and the "bounce" is the first descent of its
+    centre to z = r anywhere (reported with the reflected velocity): a smooth function of the start
+    state, which is what shooting needs. With table=True it is the first table contact.
+    """
+    net, land = _outgoing(_Flight(params, spin_W, table=table), _state(p_WB, v_WB), t_max)
+    return (
+        None if net is None else _net_crossing(net, t, params),
+        None if land is None else _bounce(land, t),
+    )
+
+
+def find_net_crossing(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    t: float = 0.0,
+    params: BallModelParams = _DEFAULT,
+    t_max: float = 2.0,
+    spin_W: ArrayLike | None = None,
+) -> NetCrossing | None:
+    """Where an outgoing ball (moving toward +y) crosses the net plane y_W = 0, or None.
+
+    The state is at time t [s]; the crossing height is that of the ball centre above the surface.
+    """
+    net, _ = _outgoing(_Flight(params, spin_W), _state(p_WB, v_WB), t_max)
+    return None if net is None else _net_crossing(net, t, params)
+
+
+def find_bounce(
+    p_WB: ArrayLike,
+    v_WB: ArrayLike,
+    t: float = 0.0,
+    params: BallModelParams = _DEFAULT,
+    t_max: float = 2.0,
+    spin_W: ArrayLike | None = None,
+) -> Bounce | None:
+    """The first table contact of a ball whose state (p_WB [m], v_WB [m/s]) is at time t [s], or None.
+
+    None if the ball misses the table and falls to the floor, or nothing happens within t_max [s].
+    """
+    _, land = _outgoing(_Flight(params, spin_W), _state(p_WB, v_WB), t_max, want_net=False)
+    return None if land is None else _bounce(land, t)

@@ -1,0 +1,417 @@
+# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (DESIGN.md 5)
+"""Goal parameters of the hitting movement (Muelling & Peters 2009, section 3.2; DESIGN.md section 7).
+
+From the virtual hitting point p_e, the incoming ball velocity I and a chosen return (bounce point
+(x_b, y_b) on the opponent's court, net-crossing height z_n), compute
+
+1. the desired outgoing ball velocity O: the drag-free closed form (the paper's eq. (1), corrected),
+   then shooting through ball_model with drag, the same flight model the estimator uses;
+2. the racket normal n = (O - I)/|O - I| (eq. (2)) and the racket speed along n from eq. (3),
+   v = (O.n + eps_R I.n) / (1 + eps_R).
+
+All vectors in the world frame W [m], [m/s]; times [s]. Heights are of the ball centre in W (z = 0 on
+the playing surface), so the centre is at z_t = ball radius when it touches the table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from services.planner import ball_model
+from services.planner.ball_model import BallModelParams
+
+__all__ = [
+    "Goal",
+    "GoalDistribution",
+    "GoalSolverConfig",
+    "GoalTarget",
+    "Infeasible",
+    "InfeasibleGoalError",
+    "ShootingResult",
+    "dragfree_outgoing_velocity",
+    "mirror_law",
+    "racket_normal",
+    "racket_speed",
+    "shoot_outgoing_velocity",
+    "solve_goal",
+]
+
+
+class Infeasible(StrEnum):
+    """Why a goal cannot be reached; the value is the human-readable reason."""
+
+    NOT_BEHIND_NET = "hitting point is not on the robot's side of the net plane (need y_e < y_n)"
+    TARGET_NOT_BEYOND_NET = "bounce target is not beyond the net plane (need y_b > y_n)"
+    NET_TOO_LOW = (
+        "net-crossing height is not above the line from the hitting point to the bounce point "
+        "(square-root argument of eq. (1) <= 0)"
+    )
+    NOT_FINITE = "input is not finite"
+    NO_CONVERGENCE = "drag-corrected shooting did not converge"
+    DEGENERATE_NORMAL = "outgoing and incoming velocity coincide: racket normal undefined"
+
+
+class InfeasibleGoalError(ValueError):
+    """Raised by the closed forms when a goal has no solution; .reason says which condition failed."""
+
+    def __init__(self, reason: Infeasible, detail: str = ""):
+        super().__init__(f"{reason.value}{': ' + detail if detail else ''}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class GoalTarget:
+    """Where the return should go: bounce point (x_b, y_b) in W [m], net-crossing height z_n [m].
+
+    z_n is the ball centre height above the playing surface in the net plane y_W = 0.
+    """
+
+    x_b: float
+    y_b: float
+    z_n: float
+
+
+@dataclass(frozen=True)
+class GoalDistribution:
+    """Distribution of plausible returns (the paper draws them; choosing them is higher-level play).
+
+    Independent uniforms on the given closed ranges; draws need an explicit numpy Generator so that
+    runs are reproducible from a seed.
+    """
+
+    x_b_range: tuple[float, float] = (-0.45, 0.45)  # [m] across the table
+    y_b_range: tuple[float, float] = (0.55, 1.0)  # [m] on the opponent's court (y > 0)
+    z_n_range: tuple[float, float] = (0.25, 0.40)  # [m] ball centre height over the net plane
+
+    def __post_init__(self) -> None:
+        for name in ("x_b_range", "y_b_range", "z_n_range"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"GoalDistribution.{name} must be a finite (lo, hi) with lo <= hi")
+        if self.y_b_range[0] <= 0.0:
+            raise ValueError("bounce targets must be on the opponent's court (y_b > 0)")
+
+    def sample(self, rng: np.random.Generator) -> GoalTarget:
+        """One target drawn with rng (never global randomness)."""
+        u = rng.uniform(size=3)
+        lo = np.array([self.x_b_range[0], self.y_b_range[0], self.z_n_range[0]])
+        hi = np.array([self.x_b_range[1], self.y_b_range[1], self.z_n_range[1]])
+        x_b, y_b, z_n = lo + u * (hi - lo)
+        return GoalTarget(x_b=float(x_b), y_b=float(y_b), z_n=float(z_n))
+
+
+@dataclass(frozen=True)
+class GoalSolverConfig:
+    """Racket restitution and the shooting solver's settings."""
+
+    racket_restitution: float = 0.78  # eps_R [-], the racket's normal coefficient of restitution
+    drag_correction: bool = True  # False: return the drag-free closed form only
+    tol: float = 1e-6  # [m] stop when net-height and bounce-point residuals are all below this
+    max_iter: int = 12
+    t_max: float = 3.0  # [s] flight time budget for one shot
+
+
+_DEFAULT_PARAMS = BallModelParams()
+_DEFAULT_CONFIG = GoalSolverConfig()
+
+
+def dragfree_outgoing_velocity(
+    p_e: ArrayLike,
+    x_b: float,
+    y_b: float,
+    z_n: float,
+    *,
+    g: float = 9.81,
+    z_t: float = 0.02,
+    y_n: float = 0.0,
+) -> tuple[np.ndarray, float]:
+    """Outgoing velocity O_W [m/s] and time to bounce t_b [s] in the drag-free model (corrected eq. (1)).
+
+    With alpha = (y_n - y_e)/(y_b - y_e) the ball reaches the net plane at alpha t_b; requiring the
+    centre to be at z_n there and at z_t (ball radius) at the bounce gives
+    t_b = sqrt(2 (z_n - alpha z_t - (1 - alpha) z_e) / (g alpha (1 - alpha))) and
+    O = ((x_b - x_e)/t_b, (y_b - y_e)/t_b, (z_t - z_e + g t_b^2 / 2)/t_b). Raises InfeasibleGoalError.
+    """
+    p = np.asarray(p_e, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(p)) and all(math.isfinite(q) for q in (x_b, y_b, z_n, g, z_t, y_n))):
+        raise InfeasibleGoalError(Infeasible.NOT_FINITE)
+    x_e, y_e, z_e = (float(c) for c in p)
+    if not y_e < y_n:
+        raise InfeasibleGoalError(Infeasible.NOT_BEHIND_NET, f"y_e = {y_e:.3f} m, y_n = {y_n:.3f} m")
+    if not y_b > y_n:
+        raise InfeasibleGoalError(Infeasible.TARGET_NOT_BEYOND_NET, f"y_b = {y_b:.3f} m, y_n = {y_n:.3f} m")
+    alpha = (y_n - y_e) / (y_b - y_e)
+    arg = z_n - alpha * z_t - (1.0 - alpha) * z_e
+    if not arg > 0.0:
+        raise InfeasibleGoalError(Infeasible.NET_TOO_LOW, f"z_n - alpha z_t - (1 - alpha) z_e = {arg:.4f} m")
+    t_b = math.sqrt(2.0 * arg / (g * alpha * (1.0 - alpha)))
+    O_W = np.array([(x_b - x_e) / t_b, (y_b - y_e) / t_b, (z_t - z_e + 0.5 * g * t_b * t_b) / t_b])
+    return O_W, t_b
+
+
+@dataclass(frozen=True)
+class ShootingResult:
+    """Outcome of drag-corrected shooting. residual = (z_net - z_n, x_bounce - x_b, y_bounce - y_b) [m]."""
+
+    O_W: np.ndarray  # [m/s]
+    residual: np.ndarray  # [m]
+    iterations: int
+    converged: bool
+    t_net: float  # [s] from the hit to the net plane
+    t_bounce: float  # [s] from the hit to the ball centre reaching z = r
+
+
+def _shot_residual(
+    p_e: np.ndarray,
+    O_W: np.ndarray,
+    target: GoalTarget,
+    params: BallModelParams,
+    config: GoalSolverConfig,
+    spin_W: ArrayLike | None,
+) -> tuple[np.ndarray, float, float] | None:
+    """Miss (z_net - z_n, x - x_b, y - y_b) [m] of O_W flown from p_e through the table (a smooth map)."""
+    net, land = ball_model.fly_outgoing(p_e, O_W, 0.0, params, config.t_max, spin_W, table=False)
+    if net is None or land is None:
+        return None
+    res = np.array([net.p_WB[2] - target.z_n, land.p_WB[0] - target.x_b, land.p_WB[1] - target.y_b])
+    return res, net.t, land.t
+
+
+def shoot_outgoing_velocity(
+    p_e: ArrayLike,
+    target: GoalTarget,
+    params: BallModelParams = _DEFAULT_PARAMS,
+    config: GoalSolverConfig = _DEFAULT_CONFIG,
+    spin_W: ArrayLike | None = None,
+) -> ShootingResult:
+    """Correct the drag-free O for drag (and spin) by shooting through ball_model.
+
+    Shooting on O directly is ill-conditioned: net height and bounce depth respond almost alike to
+    O_y and O_z, so Newton steps run along a near-null direction where the map is strongly nonlinear.
+    Instead the unknown is a virtual target u = (z_n', x_b', y_b'): O(u) is the drag-free closed form
+    aimed at u, and we solve flown(O(u)) = target for u. That map is close to a translation, so
+    Broyden's secant method from J = I (whose first step is "aim off by the miss") converges in 6-9
+    flights (measured over 3000 random and 64 corner goals of the default distribution, to 1 um).
+    Steps are halved until the miss decreases. The flight ignores the table so the miss is smooth
+    (bounce = first descent of the centre to z = r); solve_goal checks the result with the table.
+    """
+    p = np.asarray(p_e, dtype=float).reshape(3)
+    goal = np.array([target.z_n, target.x_b, target.y_b])
+
+    def fly(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+        try:
+            O_W, _ = dragfree_outgoing_velocity(p, u[1], u[2], u[0], g=params.g, z_t=params.ball_radius)
+        except InfeasibleGoalError:
+            return None
+        f = _shot_residual(p, O_W, target, params, config, spin_W)
+        return None if f is None else (O_W, f[0], f[1], f[2])
+
+    u = goal.copy()
+    first = fly(u)
+    if first is None:
+        nan = np.full(3, np.nan)
+        return ShootingResult(nan, nan, 0, False, math.nan, math.nan)
+    O_W, res, t_net, t_land = first
+    J = np.eye(3)
+    it = 0
+    while it < config.max_iter and np.max(np.abs(res)) > config.tol:
+        it += 1
+        try:
+            du = -np.linalg.solve(J, res)
+        except np.linalg.LinAlgError:
+            J, du = np.eye(3), -res
+        lam, trial = 1.0, None
+        for _ in range(6):
+            trial = fly(u + lam * du)
+            if trial is not None and np.linalg.norm(trial[1]) < np.linalg.norm(res):
+                break
+            trial = None
+            lam *= 0.5
+        if trial is None:
+            if np.array_equal(J, np.eye(3)):
+                break
+            J = np.eye(3)  # the secant model went bad: restart from "aim off by the miss"
+            continue
+        step = lam * du
+        O_W, res_new, t_net, t_land = trial
+        J = J + np.outer(res_new - res - J @ step, step) / float(step @ step)  # Broyden's good update
+        u, res = u + step, res_new
+    converged = bool(np.max(np.abs(res)) <= config.tol)
+    return ShootingResult(O_W, res, it, converged, t_net, t_land)
+
+
+def racket_normal(O_W: ArrayLike, I_W: ArrayLike) -> np.ndarray:
+    """Racket normal n = (O - I)/|O - I| (eq. (2)): the contact changes the ball velocity only along n."""
+    d = np.asarray(O_W, dtype=float) - np.asarray(I_W, dtype=float)
+    norm = float(np.linalg.norm(d))
+    if not norm > 1e-9:
+        raise InfeasibleGoalError(Infeasible.DEGENERATE_NORMAL, f"|O - I| = {norm:.3g} m/s")
+    return d / norm
+
+
+def racket_speed(O_W: ArrayLike, I_W: ArrayLike, n_W: ArrayLike, eps_R: float = 0.78) -> float:
+    """Racket speed along n [m/s] from eq. (3): O.n = -eps_R I.n + (1 + eps_R) v, solved for v."""
+    n = np.asarray(n_W, dtype=float)
+    return float((np.dot(O_W, n) + eps_R * np.dot(I_W, n)) / (1.0 + eps_R))
+
+
+def mirror_law(I_W: ArrayLike, n_W: ArrayLike, v_racket_W: ArrayLike, eps_R: float = 0.78) -> np.ndarray:
+    """Outgoing ball velocity [m/s] of the racket contact model (RL "mirror law").
+
+    O = I + (1 + eps_R) ((v_racket - I).n) n: the normal relative velocity is reversed and scaled by
+    eps_R, the tangential ball velocity is unchanged. The inverse of racket_normal/racket_speed.
+    """
+    I = np.asarray(I_W, dtype=float)  # noqa: E741 -- the paper's name
+    n = np.asarray(n_W, dtype=float)
+    return I + (1.0 + eps_R) * float(np.dot(np.asarray(v_racket_W, dtype=float) - I, n)) * n
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Goal of the hitting movement at the virtual hitting point p_e_W; vectors in W.
+
+    If not feasible, reason says why and the vectors are NaN.
+    """
+
+    feasible: bool
+    infeasible: Infeasible | None  # which condition failed, machine-readable
+    reason: str | None  # the same, human-readable, with numbers
+    p_e_W: np.ndarray  # hitting point [m]
+    I_W: np.ndarray  # incoming ball velocity at p_e [m/s]
+    target: GoalTarget
+    O_W: np.ndarray  # desired outgoing ball velocity [m/s]
+    O_dragfree_W: np.ndarray  # drag-free closed form, the shooting's first guess [m/s]
+    n_W: np.ndarray  # racket normal (unit)
+    racket_speed: float  # speed along n [m/s]
+    v_racket_W: np.ndarray  # racket velocity racket_speed * n [m/s]
+    t_b: float  # drag-free time from hit to bounce (eq. (1)) [s]
+    t_net: float  # flown time from hit to the net plane [s]
+    t_bounce: float  # flown time from hit to the bounce [s]
+    residual: np.ndarray  # flown (z_net - z_n, x_bounce - x_b, y_bounce - y_b) [m], with the table
+    iterations: int  # shooting iterations
+    converged: bool  # shooting met config.tol (True for the drag-free closed form)
+    clears_net: bool  # flown ball passes over the net top
+    lands_on_table: bool  # flown ball's first bounce is on the opponent's court
+    clears_table_end: bool  # flown ball is above the table surface where it passes the robot's end
+
+
+def _infeasible(
+    p: np.ndarray,
+    I_W: np.ndarray,
+    target: GoalTarget,
+    why: Infeasible,
+    detail: str = "",
+    O_df: np.ndarray | None = None,
+    t_b: float = math.nan,
+) -> Goal:
+    nan3 = np.full(3, np.nan)
+    return Goal(
+        feasible=False,
+        infeasible=why,
+        reason=f"{why.value}{': ' + detail if detail else ''}",
+        p_e_W=p,
+        I_W=I_W,
+        target=target,
+        O_W=nan3,
+        O_dragfree_W=nan3 if O_df is None else O_df,
+        n_W=nan3,
+        racket_speed=math.nan,
+        v_racket_W=nan3,
+        t_b=t_b,
+        t_net=math.nan,
+        t_bounce=math.nan,
+        residual=nan3,
+        iterations=0,
+        converged=False,
+        clears_net=False,
+        lands_on_table=False,
+        clears_table_end=False,
+    )
+
+
+def _clears_table_end(p: np.ndarray, O_W: np.ndarray, params: BallModelParams, spin_W: ArrayLike | None) -> bool:
+    """Whether the outgoing ball is above the surface (z > r) where it crosses the robot's table end."""
+    y_end = -params.half_length
+    if p[1] >= y_end:
+        return True
+    fl = ball_model._Flight(params, spin_W, table=False)
+    s = (float(p[0]), float(p[1]), float(p[2]), float(O_W[0]), float(O_W[1]), float(O_W[2]))
+    h = fl.h
+    for _ in range(math.ceil(2.0 / h)):
+        s1 = fl.rk4(s, h)
+        if s[1] < y_end <= s1[1]:
+            tau = fl.plane_time(s, s1, h, 1, y_end, with_contact=False)
+            return fl.rk4(s, tau)[2] > params.ball_radius
+        s = s1
+    return False
+
+
+def solve_goal(
+    p_e: ArrayLike,
+    I_W: ArrayLike,
+    target: GoalTarget,
+    params: BallModelParams = _DEFAULT_PARAMS,
+    config: GoalSolverConfig = _DEFAULT_CONFIG,
+    spin_W: ArrayLike | None = None,
+) -> Goal:
+    """Goal parameters (O, racket normal and velocity, times, checks) for one hit; never raises.
+
+    p_e: virtual hitting point in W [m]; I_W: incoming ball velocity there [m/s]; target: where the return
+    should go. The residual and the flags are from flying O through the full model (with the table).
+    """
+    p = np.asarray(p_e, dtype=float).reshape(3)
+    Iv = np.asarray(I_W, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(Iv))):
+        return _infeasible(p, Iv, target, Infeasible.NOT_FINITE)
+    try:
+        O_df, t_b = dragfree_outgoing_velocity(
+            p, target.x_b, target.y_b, target.z_n, g=params.g, z_t=params.ball_radius
+        )
+    except InfeasibleGoalError as e:
+        return _infeasible(p, Iv, target, e.reason, e.detail)
+    if config.drag_correction:
+        shot = shoot_outgoing_velocity(p, target, params, config, spin_W)
+        if not shot.converged:
+            detail = f"residual {shot.residual} m after {shot.iterations} iterations"
+            return _infeasible(p, Iv, target, Infeasible.NO_CONVERGENCE, detail, O_df, t_b)
+        O_W, iterations = shot.O_W, shot.iterations
+    else:
+        O_W, iterations = O_df, 0
+    try:
+        n = racket_normal(O_W, Iv)
+    except InfeasibleGoalError as e:
+        return _infeasible(p, Iv, target, e.reason, e.detail, O_df, t_b)
+    v = racket_speed(O_W, Iv, n, config.racket_restitution)
+    net = ball_model.find_net_crossing(p, O_W, 0.0, params, config.t_max, spin_W)
+    bounce = ball_model.find_bounce(p, O_W, 0.0, params, config.t_max, spin_W)
+    residual = np.full(3, np.nan)
+    if net is not None and bounce is not None:
+        residual = np.array([net.p_WB[2] - target.z_n, bounce.p_WB[0] - target.x_b, bounce.p_WB[1] - target.y_b])
+    return Goal(
+        feasible=True,
+        infeasible=None,
+        reason=None,
+        p_e_W=p,
+        I_W=Iv,
+        target=target,
+        O_W=O_W,
+        O_dragfree_W=O_df,
+        n_W=n,
+        racket_speed=v,
+        v_racket_W=v * n,
+        t_b=t_b,
+        t_net=math.nan if net is None else net.t,
+        t_bounce=math.nan if bounce is None else bounce.t,
+        residual=residual,
+        iterations=iterations,
+        converged=True,
+        clears_net=bool(net is not None and net.clears_net and net.n_bounces == 0),
+        lands_on_table=bool(bounce is not None and bounce.on_opponent_court),
+        clears_table_end=_clears_table_end(p, O_W, params, spin_W),
+    )
