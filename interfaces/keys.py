@@ -22,6 +22,7 @@ from interfaces.messages import (
     Outcome,
     PlannerStatus,
     ServeCommand,
+    ServiceCounters,
     WamState,
     WamStatus,
 )
@@ -40,6 +41,7 @@ PLANNER_TRAJECTORY = "tt/planner/trajectory"
 WAM_STATE = "tt/wam/state"
 WAM_STATUS = "tt/wam/status"
 ACK = "tt/ack/*"
+ADMIN_COUNTERS = "tt/admin/*/counters"
 ALIVE = "tt/alive/*"
 """Liveliness tokens (no payload, so not in TOPICS): each service declares tt/alive/<service>."""
 
@@ -89,6 +91,8 @@ TOPICS: tuple[Topic, ...] = (
           "driver state and counters, at 10 Hz and on every state change"),
     Topic(ACK, Ack, "<service>", ("sim_bridge",), None,
           "lockstep acknowledgement from a service with no other natural answer", name_field="service"),
+    Topic(ADMIN_COUNTERS, ServiceCounters, "<service>", ("tt tools",), None,
+          "queryable: a get on it replies with the service's counters", name_field="service"),
 )
 
 
@@ -111,6 +115,11 @@ def camera_calibration_key(camera: str) -> str:
 def ack_key(service: str) -> str:
     """tt/ack/<service>"""
     return _named(ACK, service)
+
+
+def admin_counters_key(service: str) -> str:
+    """tt/admin/<service>/counters (a queryable)"""
+    return _named(ADMIN_COUNTERS, service)
 
 
 def alive_key(service: str) -> str:

@@ -124,6 +124,10 @@ class ArmState(Message):
     q: np.ndarray = joints("joint angles", "rad")
     qd: np.ndarray = joints("joint velocities", "rad/s")
     tau_applied: np.ndarray = joints("joint torques applied over the step that ended at stamp_ns", "N m")
+    trajectory_seq: int | None = spec("int", "lockstep barrier: seq of the latest JointTrajectory the planner has "
+                                      "acknowledged for frames that take effect by this tick; the driver answers "
+                                      "only once it holds that trajectory. nil when there is none (or in realtime)",
+                                      optional=True)
 
 
 @schema
@@ -315,7 +319,20 @@ class Ack(Message):
     seq: int = spec("int", "seq of the message answered")
 
 
+@schema
+class ServiceCounters(Message):
+    """A service's traffic and health counters, the reply to a query on tt/admin/<service>/counters."""
+
+    stamp_ns: int = stamp("wall-clock time of the reply (counters are not tied to sim time)")
+    service: str = spec("name", "the answering service, the <service> in tt/admin/<service>/counters")
+    counters: dict[str, int] = spec("map", "counter name -> count since start: <key>_in, <key>_out, "
+                                           "<key>_decode_errors (the key's '/' as '_', '*' as 'any'), "
+                                           "handler_errors, ...", item="int", max_len=256)
+
+    MAX_BYTES = 32768
+
+
 MESSAGES: tuple[type[Message], ...] = (
     Clock, CameraFrame, CameraCalibration, ArmState, JointTorque, BallTruth, Outcome, ServeCommand,
-    BallObservation, PlannerStatus, JointTrajectory, WamState, WamStatus, Ack,
+    BallObservation, PlannerStatus, JointTrajectory, WamState, WamStatus, Ack, ServiceCounters,
 )

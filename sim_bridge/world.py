@@ -157,12 +157,14 @@ class SimWorld:
         return BallTruth(self.time_ns, self._ball_id, p, v, w, self._in_play)
 
     # ---- serving -------------------------------------------------------------------------------------
-    def serve(self, state: BallState | None = None) -> tuple[int, Aim | None]:
-        """Put a new ball in play: `state`, or a draw of the launcher protocol. Returns its id and aim."""
+    def serve(self, state: BallState | None = None, ball_id: int | None = None) -> tuple[int, Aim | None]:
+        """Put a new ball in play: `state`, or a draw of the launcher protocol. Returns its id and aim.
+
+        `ball_id` defaults to one more than the last ball's (a ServeCommand names its own)."""
         aim = None
         if state is None:
             state, aim = self.launcher.draw()
-        self._ball_id += 1
+        self._ball_id = self._ball_id + 1 if ball_id is None else ball_id
         self._set_ball(state.p_WB, state.v_WB, state.w_WB)
         self._in_play = True
         self._collect_at_ns = None

@@ -35,6 +35,7 @@ from interfaces.messages import (
     Outcome,
     PlannerStatus,
     ServeCommand,
+    ServiceCounters,
     TrajectorySegment,
     WamState,
     WamStatus,
@@ -144,7 +145,8 @@ STRATEGIES: dict[type[Message], st.SearchStrategy[Message]] = {
     Clock: st.builds(Clock, stamp_ns=ns),
     CameraFrame: camera_frames(),
     CameraCalibration: calibrations(),
-    ArmState: st.builds(ArmState, stamp_ns=ns, seq=ns, q=arr(7), qd=arr(7), tau_applied=arr(7)),
+    ArmState: st.builds(ArmState, stamp_ns=ns, seq=ns, q=arr(7), qd=arr(7), tau_applied=arr(7),
+                          trajectory_seq=st.none() | ns),
     JointTorque: st.builds(JointTorque, stamp_ns=ns, seq=ns, tau=arr(7)),
     BallTruth: st.builds(BallTruth, stamp_ns=ns, ball_id=ns, p_WB=arr(3), v_WB=arr(3), w_WB=arr(3),
                          in_play=st.booleans()),
@@ -158,6 +160,8 @@ STRATEGIES: dict[type[Message], st.SearchStrategy[Message]] = {
     WamStatus: st.builds(WamStatus, stamp_ns=ns, state=st.sampled_from(WAM_STATES), reason=text(256),
                          counters=st.dictionaries(names, ns, max_size=64)),
     Ack: st.builds(Ack, stamp_ns=ns, service=names, seq=ns),
+    ServiceCounters: st.builds(ServiceCounters, stamp_ns=ns, service=names,
+                               counters=st.dictionaries(names, ns, max_size=32)),
 }
 
 CONCRETE_KEYS = [t.key.replace("*", "cam0") for t in keys.TOPICS]

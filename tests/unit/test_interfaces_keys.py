@@ -8,10 +8,10 @@ from interfaces import keys
 from interfaces.codec import DecodeError, Message, encode
 from interfaces.messages import MESSAGES, Ack, ArmState, CameraCalibration, CameraFrame, Clock
 
-DESIGN_KEYS = {  # DESIGN section 3, plus calibration and ack
+DESIGN_KEYS = {  # DESIGN section 3, plus calibration, ack and the counters queryable
     "tt/clock", "tt/sim/camera/*/frame", "tt/sim/camera/*/calibration", "tt/sim/ball/truth", "tt/sim/outcome",
     "tt/sim/serve", "tt/sim/wam/state", "tt/sim/wam/torque", "tt/vision/ball", "tt/planner/status",
-    "tt/planner/trajectory", "tt/wam/state", "tt/wam/status", "tt/ack/*",
+    "tt/planner/trajectory", "tt/wam/state", "tt/wam/status", "tt/ack/*", "tt/admin/*/counters",
 }
 
 

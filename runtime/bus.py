@@ -1,0 +1,181 @@
+"""Zenoh sessions for the stack: one place that turns a deployment's [bus] table into a zenoh.Config.
+
+Default on one machine: loopback only, multicast scouting off, explicit endpoints. Every service is a
+client of the local router that `tt up` starts (peers connected to a router without multicast did not
+reach each other in zenoh 1.10, and the router costs one loopback hop). For several hosts the same table
+names the remote router, and `user`/`password` authenticate
+to it when the router enforces credentials (see `router_config`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the bus."""
+
+    mode: str = "client"  #: zenoh mode: client (through the router), peer or router
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)  #: endpoints to connect to
+    listen: tuple[str, ...] = ()  #: endpoints to listen on (a router listens; peers need not)
+    user: str = ""  #: user name for a router that checks credentials ("" for none)
+    password: str = ""
+    connect_timeout_ms: int = 5000  #: give up connecting after this long, with a clear error
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"bus.mode: {self.mode!r} is not one of {MODES}")
+        for name in ("connect", "listen"):
+            for endpoint in getattr(self, name):
+                if not isinstance(endpoint, str) or "/" not in endpoint:
+                    raise ValueError(f"bus.{name}: {endpoint!r} is not an endpoint like 'tcp/127.0.0.1:7447'")
+        if bool(self.user) != bool(self.password):
+            raise ValueError("bus.user and bus.password must be given together")
+        if self.connect_timeout_ms <= 0:
+            raise ValueError("bus.connect_timeout_ms must be positive")
+
+    @classmethod
+    def from_toml(cls, table: dict[str, Any]) -> BusConfig:
+        return config_from_table(cls, table, "bus")
+
+    def to_zenoh(self) -> zenoh.Config:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(self.mode))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        cfg.insert_json5("connect/timeout_ms", json.dumps(self.connect_timeout_ms))
+        if self.user:
+            cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": self.user, "password": self.password}))
+        return cfg
+
+
+def config_from_table(cls: type, table: dict[str, Any], section: str) -> Any:
+    """Build dataclass `cls` from a TOML table; unknown keys and wrong types are refused by name."""
+    if not isinstance(table, dict):
+        raise ValueError(f"[{section}] must be a table")
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise ValueError(f"[{section}]: unknown key(s) {unknown}; known: {sorted(known)}")
+    defaults = cls()  # every config dataclass has a default for every field
+    values = {}
+    for name, value in table.items():
+        default = getattr(defaults, name)
+        if isinstance(default, tuple):
+            if not isinstance(value, list):
+                raise ValueError(f"{section}.{name}: expected a list, got {type(value).__name__}")
+            value = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"{section}.{name}: expected true or false, got {value!r}")
+        elif isinstance(default, int | float) and not isinstance(value, bool):
+            if not isinstance(value, int | float) or (isinstance(default, int) and not isinstance(value, int)):
+                raise ValueError(f"{section}.{name}: expected a {type(default).__name__}, got {value!r}")
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise ValueError(f"{section}.{name}: expected a string, got {value!r}")
+        values[name] = value
+    return cls(**values)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of zenoh-python's examples, which override the config file's [bus] table."""
+    parser.add_argument("-e", "--connect", action="append", help="endpoint to connect to (repeatable)")
+    parser.add_argument("-l", "--listen", action="append", help="endpoint to listen on (repeatable)")
+    parser.add_argument("--mode", choices=MODES, help="zenoh mode")
+
+
+def bus_from_arguments(bus: BusConfig, args: argparse.Namespace) -> BusConfig:
+    changes: dict[str, Any] = {}
+    if args.connect:
+        changes["connect"] = tuple(args.connect)
+    if args.listen:
+        changes["listen"] = tuple(args.listen)
+    if args.mode:
+        changes["mode"] = args.mode
+    return replace(bus, **changes)
+
+
+def open_session(bus: BusConfig) -> zenoh.Session:
+    """Open a session or fail with an error that says where it tried to connect."""
+    try:
+        return zenoh.open(bus.to_zenoh())
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"cannot join the Zenoh bus (mode {bus.mode}, connect {list(bus.connect)}, "
+                              f"listen {list(bus.listen)}): {str(exc).splitlines()[0]}") from exc
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """The bus's router: `tt router` (a Python session in router mode) or the eclipse/zenoh image."""
+
+    listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    credentials_file: str = ""  #: "user:password" per line; "" = no authentication
+    acl: bool = False  #: only the planner may publish trajectories, only the driver torques
+
+    @classmethod
+    def from_toml(cls, table: dict[str, Any]) -> RouterConfig:
+        return config_from_table(cls, table, "router")
+
+
+#: Which user may publish which command key (the access-control rules of a secured deployment).
+COMMAND_PUBLISHERS = {"tt/planner/trajectory": "planner", "tt/sim/wam/torque": "wam_driver"}
+
+
+def router_config(router: RouterConfig, base_dir: Path | None = None) -> dict[str, Any]:
+    """The router's zenoh configuration as a JSON-able dict (also written out for the eclipse/zenoh image)."""
+    cfg: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": list(router.listen)},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    if router.credentials_file:
+        path = Path(router.credentials_file)
+        if base_dir is not None and not path.is_absolute():
+            path = base_dir / path
+        if not path.is_file():
+            raise ValueError(f"router.credentials_file: {path} does not exist")
+        users = [line.split(":", 1)[0] for line in path.read_text().splitlines() if ":" in line]
+        cfg["transport"] = {"auth": {"usrpwd": {"dictionary_file": str(path)}}}
+        if router.acl:
+            cfg["access_control"] = _acl(users)
+    elif router.acl:
+        raise ValueError("router.acl needs router.credentials_file: the rules are per user")
+    return cfg
+
+
+def _acl(users: list[str]) -> dict[str, Any]:
+    """Deny put on each command key to every user but its one publisher; everything else is allowed."""
+    rules, subjects, policies = [], [], []
+    for key, publisher in COMMAND_PUBLISHERS.items():
+        others = [u for u in users if u != publisher]
+        if not others:
+            continue
+        rule_id = "no_put_" + key.replace("/", "_")
+        rules.append({"id": rule_id, "permission": "deny", "flows": ["ingress"], "messages": ["put"],
+                      "key_exprs": [key]})
+        subjects.append({"id": "not_" + publisher + "_" + rule_id, "usernames": others})
+        policies.append({"rules": [rule_id], "subjects": ["not_" + publisher + "_" + rule_id]})
+    return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def open_router(router: RouterConfig, base_dir: Path | None = None) -> zenoh.Session:
+    cfg = zenoh.Config()
+    for key, value in router_config(router, base_dir).items():
+        cfg.insert_json5(key, json.dumps(value))
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"cannot start the Zenoh router on {list(router.listen)}: "
+                              f"{str(exc).splitlines()[0]}") from exc

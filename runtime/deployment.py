@@ -1,0 +1,51 @@
+"""One TOML file per deployment (configs/sim.toml, configs/lab.toml): every process reads its own table
+from it, and a bad file stops the process before anything starts, with the file and key in the error."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from runtime.bus import BusConfig
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
+SECTIONS = ("bus", "router", "sim_bridge", "wam_driver", "vision", "planner", "up", "bench")
+
+
+class ConfigError(ValueError):
+    """A deployment file that cannot be used; the message names the file and what is wrong."""
+
+
+def load_deployment(path: str | Path = DEFAULT_CONFIG) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    unknown = sorted(set(doc) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{path}: unknown table(s) {unknown}; known: {list(SECTIONS)}")
+    doc["_path"] = path
+    return doc
+
+
+def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
+    return dict(doc.get(name, {}))
+
+
+def bus_config(doc: dict[str, Any]) -> BusConfig:
+    try:
+        return BusConfig.from_toml(section(doc, "bus"))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{doc['_path']}: {exc}") from exc
+
+
+def build(doc: dict[str, Any], name: str, factory: Any) -> Any:
+    """`factory(table)` for table `name`, with the file's name on any error."""
+    try:
+        return factory(section(doc, name))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{doc['_path']}: {exc}") from exc

@@ -1,0 +1,175 @@
+"""What every service process shares: the session, its liveliness token, decoding subscribers that count
+and drop bad input, counting publishers, a counters queryable, structured logs and a clean stop.
+
+A node builds one `Service`, declares its subscribers and publishers, then runs its loop until
+`service.stopping` is set (SIGINT or SIGTERM); `close()` removes the token and closes the session, so
+`tt up` and tests see the service leave within the 2 s that a stop may take.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from interfaces.codec import DecodeError, Message, encode
+from interfaces.keys import admin_counters_key, alive_key, decode
+from interfaces.messages import ServiceCounters
+from runtime.bus import BusConfig, open_session
+
+
+class _KeyValueFormatter(logging.Formatter):
+    """One line per record: time, level, service, message, then key=value fields."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        fields = getattr(record, "fields", {})
+        extra = "".join(f" {k}={v}" for k, v in fields.items())
+        stamp = time.strftime("%H:%M:%S", time.localtime(record.created)) + f".{int(record.msecs):03d}"
+        return f"{stamp} {record.levelname.lower():5s} {record.name}: {record.getMessage()}{extra}"
+
+
+def make_logger(service: str, level: int = logging.INFO) -> logging.Logger:
+    log = logging.getLogger(service)
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_KeyValueFormatter())
+        log.addHandler(handler)
+        log.propagate = False
+    log.setLevel(level)
+    return log
+
+
+def counter_name(key: str, what: str) -> str:
+    """Counter names are key chunks joined by '_' (they travel as msgpack map keys that must be names)."""
+    return key.replace("/", "_").replace("*", "any") + "_" + what
+
+
+class Publisher:
+    """Encodes and puts messages on one key, counting them."""
+
+    def __init__(self, service: Service, key: str, *, block: bool) -> None:
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._pub = service.session.declare_publisher(key, congestion_control=congestion)
+        self._service = service
+        self._count = counter_name(key, "out")
+
+    def put(self, msg: Message) -> None:
+        self._pub.put(encode(msg))
+        self._service.count(self._count)
+
+    def has_subscribers(self) -> bool:
+        """Whether a subscriber is reachable: a lockstep publisher must not talk before anyone listens."""
+        return bool(self._pub.matching_status.matching)
+
+
+class Service:
+    """One process on the bus."""
+
+    def __init__(self, name: str, bus: BusConfig, log_level: int = logging.INFO) -> None:
+        self.name = name
+        self.log = make_logger(name, log_level)
+        self.stopping = threading.Event()
+        self._counters: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._declared: list[Any] = []
+        self.session = open_session(bus)
+        self._declared.append(self.session.declare_queryable(admin_counters_key(name), self._on_counters_query))
+        self._token: zenoh.LivelinessToken | None = None
+
+    # ---- lifecycle -------------------------------------------------------------------------------------
+    def ready(self, **fields: Any) -> None:
+        """Declare the liveliness token tt/alive/<name>: the service is up and serving."""
+        self._token = self.session.liveliness().declare_token(alive_key(self.name))
+        self.info("ready", **fields)
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT and SIGTERM set `stopping`; the node's loop then ends and `close()` runs."""
+        def on_signal(signum: int, _frame: Any) -> None:
+            self.info("stopping", signal=signal.Signals(signum).name)
+            self.stopping.set()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for entity in self._declared:
+            with contextlib.suppress(zenoh.ZError):  # already gone with a closing session
+                entity.undeclare()
+        self._declared.clear()
+        self.session.close()
+        self.info("stopped", **self.counters())
+
+    # ---- traffic ---------------------------------------------------------------------------------------
+    def publisher(self, key: str, *, block: bool = False) -> Publisher:
+        """`block=True` for lockstep traffic, which must never be dropped under load."""
+        return Publisher(self, key, block=block)
+
+    def subscribe(self, key: str, handler: Callable[[str, Message], None]) -> None:
+        """Call `handler(key, message)` for every valid message on `key` (wildcards allowed).
+
+        A payload that does not decode is dropped, counted and logged with its key and the reason; an
+        exception in the handler is counted and logged. Neither ends the process.
+        """
+        count_in, count_bad = counter_name(key, "in"), counter_name(key, "decode_errors")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            sample_key = str(sample.key_expr)
+            try:
+                msg = decode(sample_key, sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.count(count_bad)
+                self.log.warning("dropped a malformed message", extra={"fields": {"key": sample_key,
+                                                                                   "reason": exc.reason}})
+                return
+            self.count(count_in)
+            try:
+                handler(sample_key, msg)
+            except Exception as exc:  # a bug in one handler must not take the process down
+                self.count("handler_errors")
+                self.log.exception("handler failed", extra={"fields": {"key": sample_key, "error": repr(exc)}})
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    # ---- counters and logs -----------------------------------------------------------------------------
+    def is_alive(self, service: str, timeout_s: float = 1.0) -> bool:
+        """Whether `service` holds its liveliness token tt/alive/<service>."""
+        replies = self.session.liveliness().get(alive_key(service), timeout=timeout_s)
+        return any(r.ok is not None for r in replies)
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counters[name] += n
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counters)
+
+    def _on_counters_query(self, query: zenoh.Query) -> None:
+        reply = ServiceCounters(stamp_ns=time.time_ns(), service=self.name, counters=self.counters())
+        query.reply(admin_counters_key(self.name), encode(reply))
+
+    def info(self, message: str, **fields: Any) -> None:
+        self.log.info(message, extra={"fields": fields})
+
+    def warning(self, message: str, **fields: Any) -> None:
+        self.log.warning(message, extra={"fields": fields})
+
+
+def query_counters(session: zenoh.Session, service: str, timeout_s: float = 2.0) -> dict[str, int]:
+    """Ask a running service for its counters (what `tt counters <service>` prints)."""
+    for reply in session.get(admin_counters_key(service), timeout=timeout_s):
+        if reply.ok is not None:
+            msg = decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+            return dict(msg.counters)
+    raise TimeoutError(f"no reply from service {service!r} within {timeout_s} s")

@@ -1,0 +1,323 @@
+"""The sim_bridge process: SimWorld on the bus, in realtime or lockstep.
+
+Every control tick k at sim time t_k it publishes the clock and the arm state (seq k), then applies a
+torque and steps: in **realtime** the latest torque received (zero before the first), paced to the wall
+clock; in **lockstep** exactly the JointTorque that answers tick k, waiting for it. Frames rendered during
+the step go out as CameraFrames; referee outcomes, ball truth every tick, calibrations at start and at
+1 Hz of sim time.
+
+Lockstep barrier for the planner (docs/interfaces.md, "Lockstep"): a frame set captured at t_f is meant
+to act on the arm from t_f + decision_latency at the earliest (vision, planning and transport time put
+back). Before publishing tick k the bridge therefore waits until the planner has answered (PlannerStatus
+with obs_seq) every frame set with t_f + decision_latency <= t_k, and stamps tick k with the latest
+trajectory seq those answers name; the driver computes tick k only once it holds that trajectory. Zenoh
+orders messages per publisher only, so every wait names the sequence number it waits for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from interfaces import keys
+from interfaces.messages import (
+    ArmState,
+    BallTruth,
+    CameraCalibration,
+    CameraFrame,
+    Clock,
+    JointTorque,
+    Outcome,
+    PlannerStatus,
+    ServeCommand,
+)
+from runtime.bus import add_bus_arguments, bus_from_arguments, config_from_table
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.service import Service
+
+MODES = ("realtime", "lockstep")
+PARTICIPANTS = ("wam_driver", "planner")
+CALIBRATION_PERIOD_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class SimBridgeConfig:
+    mode: str = "realtime"  #: realtime or lockstep
+    seed: int = 0  #: launcher seed
+    render: bool = True  #: render and publish the vision cameras
+    camera_width: int = 640  #: [px]
+    camera_height: int = 480  #: [px]
+    magnus: bool = False  #: spin lift on the ball
+    serve_period_s: float = 0.0  #: > 0: serve a launcher ball every this many seconds of sim time
+    first_serve_s: float = 0.5  #: sim time of the first automatic serve [s]
+    balls: int = 0  #: automatic serves stop after this many (0: no limit)
+    serves_file: str = ""  #: automatic serves replay this file (docs/serves.md) instead of launcher draws
+    duration_s: float = 0.0  #: stop after this much sim time (0: run until stopped)
+    wait_for: tuple[str, ...] = ("wam_driver",)  #: lockstep: whose answers each tick waits for
+    decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
+    answer_timeout_s: float = 10.0  #: lockstep: wall time to wait for an answer before giving up
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"sim_bridge.mode: {self.mode!r} is not one of {MODES}")
+        bad = [p for p in self.wait_for if p not in PARTICIPANTS]
+        if bad:
+            raise ValueError(f"sim_bridge.wait_for: {bad} are not lockstep participants {PARTICIPANTS}")
+        for name in ("serve_period_s", "duration_s", "decision_latency_ms", "first_serve_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"sim_bridge.{name} must not be negative")
+        if self.answer_timeout_s <= 0 or self.balls < 0:
+            raise ValueError("sim_bridge.answer_timeout_s must be positive and balls not negative")
+        if self.serves_file and not Path(self.serves_file).is_file():
+            raise ValueError(f"sim_bridge.serves_file: {self.serves_file} does not exist")
+
+    @classmethod
+    def from_toml(cls, table: dict[str, Any]) -> SimBridgeConfig:
+        return config_from_table(cls, table, "sim_bridge")
+
+
+class AnswerTimeoutError(RuntimeError):
+    """A lockstep participant did not answer in time."""
+
+
+class _Inbox:
+    """What the bridge receives from other processes, guarded for the Zenoh callback threads."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.torques: dict[int, np.ndarray] = {}
+        self.latest_torque: np.ndarray | None = None
+        self.answered_obs_seq = -1
+        self.trajectory_seq_by_obs: deque[tuple[int, int | None]] = deque()
+        self.serves: deque[ServeCommand] = deque()
+
+    def on_torque(self, _key: str, msg: JointTorque) -> None:
+        with self.cond:
+            self.torques[msg.seq] = np.asarray(msg.tau)
+            self.latest_torque = np.asarray(msg.tau)
+            self.cond.notify_all()
+
+    def on_planner_status(self, _key: str, msg: PlannerStatus) -> None:
+        if msg.obs_seq is None:
+            return
+        with self.cond:
+            if msg.obs_seq > self.answered_obs_seq:
+                self.answered_obs_seq = msg.obs_seq
+                self.trajectory_seq_by_obs.append((msg.obs_seq, msg.trajectory_seq))
+            self.cond.notify_all()
+
+    def on_serve(self, _key: str, msg: ServeCommand) -> None:
+        with self.cond:
+            self.serves.append(msg)
+
+
+class SimBridge:
+    """Runs the world on the bus. Construct, then `run()` until stopped or `duration_s` is reached."""
+
+    def __init__(self, config: SimBridgeConfig, service: Service) -> None:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from sim_bridge.launcher import load_serve_file
+        from sim_bridge.world import CameraConfig, SimWorld, WorldConfig
+
+        self.config = config
+        self.service = service
+        self.world = SimWorld(WorldConfig(render=config.render, magnus=config.magnus,
+                                          cameras=CameraConfig(width=config.camera_width,
+                                                               height=config.camera_height)), seed=config.seed)
+        self._replay = load_serve_file(config.serves_file) if config.serves_file else None
+        self.inbox = _Inbox()
+        lockstep = config.mode == "lockstep"
+        s = service
+        self._pub_clock = s.publisher(keys.CLOCK)
+        self._pub_state = s.publisher(keys.SIM_WAM_STATE, block=lockstep)
+        self._pub_truth = s.publisher(keys.SIM_BALL_TRUTH, block=lockstep)
+        self._pub_outcome = s.publisher(keys.SIM_OUTCOME, block=True)
+        cams = self.world.config.cameras.names
+        self._pub_frame = {c: s.publisher(keys.camera_frame_key(c), block=lockstep) for c in cams}
+        self._pub_calib = {c: s.publisher(keys.camera_calibration_key(c), block=True) for c in cams}
+        s.subscribe(keys.SIM_WAM_TORQUE, self.inbox.on_torque)
+        s.subscribe(keys.PLANNER_STATUS, self.inbox.on_planner_status)
+        s.subscribe(keys.SIM_SERVE, self.inbox.on_serve)
+        self._frames_waiting: deque[tuple[int, int]] = deque()  # (frame seq, capture time) not yet answered
+        self._trajectory_seq: int | None = None
+        self._auto_served = 0
+        self._next_auto_serve_ns = int(config.first_serve_s * 1e9)
+        self._next_calibration_ns = 0
+        self.ticks = 0
+        self.realtime_lag_ns = 0  #: how far behind the wall clock the loop ended (realtime)
+
+    # ---- the loop --------------------------------------------------------------------------------------
+    def run(self) -> None:
+        cfg = self.config
+        lockstep = cfg.mode == "lockstep"
+        end_ns = int(cfg.duration_s * 1e9) if cfg.duration_s > 0 else None
+        self.service.ready(mode=cfg.mode, seed=cfg.seed, cameras=",".join(self.world.config.cameras.names))
+        if lockstep:
+            self._wait_for_participants()
+        wall_start = time.monotonic_ns()
+        while not self.service.stopping.is_set():
+            t_k = self.world.time_ns
+            if end_ns is not None and t_k >= end_ns:
+                break
+            self._serve_due(t_k)
+            if t_k >= self._next_calibration_ns:
+                self._publish_calibrations(t_k)
+                self._next_calibration_ns += CALIBRATION_PERIOD_NS
+            self._pub_clock.put(Clock(stamp_ns=t_k))
+            if lockstep and "planner" in cfg.wait_for:
+                self._wait_for_planner(t_k)
+            arm = self.world.arm_state()
+            self._pub_state.put(ArmState(stamp_ns=t_k, seq=self.ticks, q=arm.q, qd=arm.qd, tau_applied=arm.tau,
+                                         trajectory_seq=self._trajectory_seq if lockstep else None))
+            if lockstep and "wam_driver" in cfg.wait_for:
+                tau = self._wait_for_torque(self.ticks)
+            else:
+                with self.inbox.cond:
+                    tau = self.inbox.latest_torque
+                tau = np.zeros(7) if tau is None else tau
+            result = self.world.step(tau)
+            self.ticks += 1
+            self._publish_step(result)
+            if not lockstep:
+                ahead_ns = wall_start + self.world.time_ns - time.monotonic_ns()
+                if ahead_ns > 0:
+                    time.sleep(ahead_ns / 1e9)
+                else:
+                    self.realtime_lag_ns = -ahead_ns
+        self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
+
+    def _serve_due(self, t_k: int) -> None:
+        with self.inbox.cond:
+            commands = [c for c in self.inbox.serves if c.stamp_ns <= t_k]
+            for c in commands:
+                self.inbox.serves.remove(c)
+        from sim_bridge.launcher import BallState
+
+        for cmd in commands:
+            state = None if cmd.mode == "launcher" else BallState(tuple(cmd.p0_WB), tuple(cmd.v0_WB),
+                                                                  tuple(cmd.w0_WB))
+            self.world.serve(state, ball_id=cmd.ball_id)
+            self.service.info("serve", ball_id=cmd.ball_id, mode=cmd.mode)
+        cfg = self.config
+        limit = cfg.balls or (len(self._replay) if self._replay else 0)
+        if cfg.serve_period_s > 0 and t_k >= self._next_auto_serve_ns and (not limit or self._auto_served < limit):
+            state = self._replay[self._auto_served % len(self._replay)] if self._replay else None
+            ball_id, aim = self.world.serve(state)
+            self._auto_served += 1
+            self._next_auto_serve_ns += int(cfg.serve_period_s * 1e9)
+            target = f"({aim.bounce_target_W[0]:+.2f}, {aim.bounce_target_W[1]:+.2f})" if aim else "replay"
+            self.service.info("serve", ball_id=ball_id, target=target)
+
+    def _publish_step(self, result: Any) -> None:
+        for frame in result.frames:
+            h, w, _ = frame.image.shape
+            self._pub_frame[frame.camera].put(CameraFrame(
+                stamp_ns=frame.stamp_ns, camera=frame.camera, seq=frame.seq, width=w, height=h, encoding="rgb8",
+                data=frame.image.tobytes()))
+        if result.frames:
+            self._frames_waiting.append((result.frames[0].seq, result.frames[0].stamp_ns))
+        for o in result.outcomes:
+            self._pub_outcome.put(Outcome(stamp_ns=o.stamp_ns, ball_id=o.ball_id, outcome=o.outcome,
+                                          p_WL=o.landing_point_W, contact_time_ns=o.racket_contact_ns,
+                                          detail=o.detail))
+            self.service.info("outcome", ball_id=o.ball_id, outcome=o.outcome)
+        b = self.world.ball_truth()
+        self._pub_truth.put(BallTruth(stamp_ns=b.stamp_ns, ball_id=b.ball_id, p_WB=b.p_WB, v_WB=b.v_WB,
+                                      w_WB=b.w_WB, in_play=b.in_play))
+
+    def _publish_calibrations(self, t_k: int) -> None:
+        for cam, pub in self._pub_calib.items():
+            c = self.world.calibration(cam)
+            pub.put(CameraCalibration(stamp_ns=t_k, camera=cam, width=c.width, height=c.height, K=c.K,
+                                      dist=c.dist, R_CW=c.R_CW, t_CW=c.t_CW))
+
+    # ---- lockstep waits --------------------------------------------------------------------------------
+    def _wait(self, ready: Any, what: str) -> None:
+        deadline = time.monotonic() + self.config.answer_timeout_s
+        with self.inbox.cond:
+            while not ready():
+                if self.service.stopping.is_set():
+                    return
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AnswerTimeoutError(f"no answer from {what} within {self.config.answer_timeout_s} s")
+                self.inbox.cond.wait(min(remaining, 0.1))
+
+    def _wait_for_participants(self) -> None:
+        """Lockstep starts only when every participant is alive and listening: a lost first tick would
+        stall the run."""
+        deadline = time.monotonic() + self.config.answer_timeout_s
+        listening = {"wam_driver": self._pub_state, "planner": next(iter(self._pub_frame.values()))}
+        for who in self.config.wait_for:
+            while not (self.service.is_alive(who, 0.5) and listening[who].has_subscribers()):
+                if self.service.stopping.is_set():
+                    return
+                if time.monotonic() > deadline:
+                    raise AnswerTimeoutError(f"lockstep participant {who} is not on the bus after "
+                                             f"{self.config.answer_timeout_s} s")
+                time.sleep(0.05)
+            self.service.info("participant ready", service=who)
+
+    def _wait_for_torque(self, seq: int) -> np.ndarray:
+        self._wait(lambda: seq in self.inbox.torques, f"wam_driver for tick {seq}")
+        with self.inbox.cond:
+            tau = self.inbox.torques.pop(seq, np.zeros(7))
+            for old in [s for s in self.inbox.torques if s < seq]:
+                del self.inbox.torques[old]
+        return tau
+
+    def _wait_for_planner(self, t_k: int) -> None:
+        latency_ns = int(self.config.decision_latency_ms * 1e6)
+        due = [seq for seq, t_f in self._frames_waiting if t_f + latency_ns <= t_k]
+        if not due:
+            return
+        last = due[-1]
+        self._wait(lambda: self.inbox.answered_obs_seq >= last, f"planner for frame set {last}")
+        while self._frames_waiting and self._frames_waiting[0][0] <= last:
+            self._frames_waiting.popleft()
+        with self.inbox.cond:
+            while self.inbox.trajectory_seq_by_obs and self.inbox.trajectory_seq_by_obs[0][0] <= last:
+                _, seq = self.inbox.trajectory_seq_by_obs.popleft()
+                if seq is not None:
+                    self._trajectory_seq = seq
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge", description="The simulated world on the bus.")
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                        help="deployment TOML (default configs/sim.toml)")
+    parser.add_argument("--run-mode", choices=MODES, help="override sim_bridge.mode (realtime or lockstep)")
+    parser.add_argument("--seed", type=int, help="override sim_bridge.seed")
+    parser.add_argument("--duration", type=float, help="override sim_bridge.duration_s [s]")
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        doc = load_deployment(args.config)
+        bus = bus_from_arguments(bus_config(doc), args)
+        table = dict(doc.get("sim_bridge", {}))
+        for key, value in (("mode", args.run_mode), ("seed", args.seed), ("duration_s", args.duration)):
+            if value is not None:
+                table[key] = value
+        config = build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
+    except ConfigError as exc:
+        print(f"sim_bridge: {exc}", file=sys.stderr)
+        return 2
+    service = Service("sim_bridge", bus)
+    service.install_signal_handlers()
+    try:
+        SimBridge(config, service).run()
+    except AnswerTimeoutError as exc:
+        service.log.error(str(exc))
+        return 1
+    finally:
+        service.close()
+    return 0

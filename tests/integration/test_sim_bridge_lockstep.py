@@ -1,0 +1,102 @@
+"""sim_bridge as a real process in lockstep, with this test acting as the driver over Zenoh."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from interfaces import keys
+from interfaces.codec import encode
+from interfaces.messages import JointTorque
+
+from .bus_harness import Processes, free_port, session, wait_alive, write_config
+
+SIM_SECONDS = 2.0
+
+
+def run_lockstep(tmp_path, seed: int) -> dict:
+    port = free_port()
+    cfg = write_config(tmp_path, port, f"""
+[sim_bridge]
+mode = "lockstep"
+seed = {seed}
+camera_width = 160
+camera_height = 120
+serve_period_s = 1.0
+first_serve_s = 0.2
+duration_s = {SIM_SECONDS}
+wait_for = ["wam_driver"]
+""")
+    procs = Processes(tmp_path)
+    procs.start("router", "runtime.router", "--config", str(cfg))
+    s = session(port)
+    got = {"states": [], "frames": [], "truth": []}
+    lock = threading.Lock()
+    pub = s.declare_publisher(keys.SIM_WAM_TORQUE)
+
+    def on_state(sample):
+        msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            got["states"].append((msg.seq, msg.stamp_ns))
+        # the driver's answer: gravity is not compensated here, a plain damping torque is enough
+        pub.put(encode(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=-0.5 * np.asarray(msg.qd))))
+
+    def on_frame(sample):
+        msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            got["frames"].append((msg.camera, msg.seq, msg.stamp_ns))
+
+    def on_truth(sample):
+        msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            got["truth"].append((msg.stamp_ns, *msg.p_WB, *msg.v_WB))
+
+    token = s.liveliness().declare_token("tt/alive/wam_driver")  # this test plays the driver
+    subs = [s.declare_subscriber(keys.SIM_WAM_STATE, on_state),
+            s.declare_subscriber(keys.SIM_CAMERA_FRAME, on_frame),
+            s.declare_subscriber(keys.SIM_BALL_TRUTH, on_truth)]
+    try:
+        wait_alive(s, "router")
+        time.sleep(0.3)
+        proc = procs.start("sim_bridge", "sim_bridge", "--config", str(cfg))
+        rc = proc.wait(120)
+        assert rc == 0, procs.log("sim_bridge")
+        time.sleep(0.3)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        token.undeclare()
+        s.close()
+        procs.stop_all()
+    return got
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return [run_lockstep(tmp_path_factory.mktemp(f"run{i}"), seed=5) for i in range(2)]
+
+
+def test_every_tick_is_answered_and_state_comes_at_the_control_rate(runs):
+    states = runs[0]["states"]
+    n_ticks = int(SIM_SECONDS / 0.002)
+    assert [seq for seq, _ in states] == list(range(n_ticks))
+    assert [stamp for _, stamp in states] == [k * 2_000_000 for k in range(n_ticks)]
+
+
+def test_frames_at_60_hz_of_sim_time(runs):
+    frames = runs[0]["frames"]
+    for camera in ("cam_left", "cam_right"):
+        stamps = [t for c, _, t in frames if c == camera]
+        assert len(stamps) == 121  # frames 0..120: the last is captured at t = 2 s, in the last step
+        periods = np.diff(stamps) / 1e9
+        assert np.all(np.abs(periods - 1 / 60) < 0.0006)
+
+
+def test_two_lockstep_runs_with_the_same_seed_give_identical_ball_truth(runs):
+    a, b = (np.array(r["truth"]) for r in runs)
+    assert len(a) == int(SIM_SECONDS / 0.002)
+    assert np.ptp(a[:, 2]) > 1.0  # a ball really flew
+    np.testing.assert_array_equal(a, b)
