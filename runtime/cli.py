@@ -1,16 +1,25 @@
-"""`tt`: the project's command line. Subcommands are added as the stack grows."""
+"""`tt`: the project's command line."""
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 
-USAGE = """usage: tt <command> [options]
+#: command -> (module with a main(argv), one-line help)
+COMMANDS = {
+    "up": ("runtime.up", "start the stack (router + services) on loopback, stream logs, Ctrl-C stops it"),
+    "router": ("runtime.router", "run the bus's Zenoh router (with credentials and access control if set)"),
+    "topics": ("runtime.topics", "list every key, its message, publisher, subscribers, rate (--json, --fields)"),
+    "demo": ("sim_bridge.demo", "world only: serve balls at the arm holding its posture, write a video"),
+}
 
-commands:
-  demo     serve balls at the arm holding its posture; print outcomes, write a video (world only)
 
-run `tt <command> --help` for the options of a command."""
+def usage() -> str:
+    lines = ["usage: tt <command> [options]", "", "commands:"]
+    lines += [f"  {name:9s}{text}" for name, (_, text) in COMMANDS.items()]
+    lines += ["", "run `tt <command> --help` for the options of a command."]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -18,15 +27,14 @@ def main(argv: list[str] | None = None) -> int:
     # Offscreen rendering without a display; set before anything imports mujoco.
     os.environ.setdefault("MUJOCO_GL", "egl")
     if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE)
+        print(usage())
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    if command == "demo":
-        from sim_bridge.demo import main as demo_main
-
-        return demo_main(rest)
-    print(f"tt: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
-    return 2
+    if command not in COMMANDS:
+        print(f"tt: unknown command {command!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[command][0])
+    return module.main(rest)
 
 
 if __name__ == "__main__":

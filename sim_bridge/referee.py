@@ -67,9 +67,14 @@ class Referee:
     def active(self) -> bool:
         return self._episode is not None
 
-    def start(self, ball_id: int, stamp_ns: int) -> None:
-        """A new ball has left the launcher; any unfinished episode is dropped."""
+    def start(self, ball_id: int, stamp_ns: int) -> Outcome | None:
+        """A new ball has left the launcher. An unfinished episode ends now, judged as at its time limit."""
+        ended = None
+        if self._episode is not None:
+            ep = self._episode
+            ended = self._end(ep, stamp_ns, "out" if ep.racket_contacts else "missed", None, "next serve")
         self._episode = _Episode(ball_id=ball_id, start_ns=stamp_ns)
+        return ended
 
     def update(self, stamp_ns: int, p_WB: np.ndarray, v_WB: np.ndarray, touching: frozenset[str]) -> Outcome | None:
         """Feed one physics step: time [ns], ball position [m] and velocity [m/s] in W, geoms in contact.

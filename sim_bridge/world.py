@@ -139,6 +139,7 @@ class SimWorld:
         self._in_play = False
         self._collect_at_ns: int | None = None
         self._tau_applied = np.zeros(7)
+        self._pending_outcomes: list[Outcome] = []  # decided outside a step (a serve ended the last ball)
         self._next_frame = 0
         self.data.qpos[self._arm_qpos] = self.config.q_initial if q is None else q
         self._park_ball()
@@ -168,7 +169,9 @@ class SimWorld:
         self._set_ball(state.p_WB, state.v_WB, state.w_WB)
         self._in_play = True
         self._collect_at_ns = None
-        self.referee.start(self._ball_id, self.time_ns)
+        ended = self.referee.start(self._ball_id, self.time_ns)
+        if ended is not None:
+            self._pending_outcomes.append(ended)
         mujoco.mj_forward(self.model, self.data)
         return self._ball_id, aim
 
@@ -190,7 +193,7 @@ class SimWorld:
             raise ValueError(f"tau must be 7 finite torques [N m], got {tau!r}")
         self._tau_applied = np.clip(tau, -self.tau_max, self.tau_max)
         self.data.ctrl[:] = self._tau_applied
-        outcomes: list[Outcome] = []
+        outcomes, self._pending_outcomes = self._pending_outcomes, []
         frames: list[Frame] = []
         for _ in range(self._substeps):
             mujoco.mj_step(self.model, self.data)

@@ -110,3 +110,12 @@ def test_time_limit_ends_an_undecided_ball():
 def test_every_class_is_covered_by_a_test_above():
     covered = {"returned", "missed", "net", "out", "own_side", "double_hit", "hit_arm", "volley", "bad_serve"}
     assert covered == set(OUTCOMES)
+
+
+def test_a_new_serve_ends_an_undecided_ball():
+    ref = Referee()
+    ref.start(ball_id=1, stamp_ns=0)
+    assert ref.update(10 * MS, np.array([0.3, 1.0, 0.5]), np.zeros(3), frozenset()) is None
+    ended = ref.start(ball_id=2, stamp_ns=20 * MS)
+    assert (ended.ball_id, ended.outcome, ended.detail) == (1, "missed", "next serve")
+    assert ref.start(ball_id=3, stamp_ns=30 * MS).ball_id == 2

@@ -1,0 +1,186 @@
+"""`tt up`: start the stack as local processes on loopback, stream their logs, stop them all together.
+
+It starts the router, then every service of the deployment that exists in this checkout, waits for each
+one's liveliness token, prefixes and streams their logs, and prints each referee outcome with the running
+return rate. Ctrl-C (or SIGTERM) stops all of them cleanly; if one of them dies, the others are stopped
+and `tt up` exits with a message naming it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from interfaces import keys
+from runtime.bus import config_from_table
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.service import make_logger
+
+#: Services in start order, and the module that runs each.
+SERVICES = {"sim_bridge": "sim_bridge", "wam_driver": "services.wam_driver", "vision": "services.vision",
+            "planner": "services.planner"}
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    services: tuple[str, ...] = tuple(SERVICES)  #: which services to start (those present in the checkout)
+    ready_timeout_s: float = 60.0  #: how long a service may take to declare its liveliness token
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.services if s not in SERVICES]
+        if unknown:
+            raise ValueError(f"up.services: unknown service(s) {unknown}; known: {list(SERVICES)}")
+
+    @classmethod
+    def from_toml(cls, table: dict[str, Any]) -> UpConfig:
+        return config_from_table(cls, table, "up")
+
+
+def available(module: str) -> bool:
+    """A service exists in this checkout when its package has a __main__."""
+    try:
+        return importlib.util.find_spec(module + ".__main__") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+class Stack:
+    def __init__(self, config_path: Path, extra_args: dict[str, list[str]]) -> None:
+        self.config_path = config_path
+        self.extra_args = extra_args
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._print_lock = threading.Lock()
+
+    def say(self, name: str, line: str) -> None:
+        with self._print_lock:
+            print(f"[{name:10s}] {line}", flush=True)
+
+    def start(self, name: str, module: str) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.setdefault("MUJOCO_GL", "egl")
+        cmd = [sys.executable, "-m", module, "--config", str(self.config_path), *self.extra_args.get(name, [])]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                                start_new_session=True)  # Ctrl-C reaches tt up only; it stops the rest
+        self.procs[name] = proc
+        self.say("tt up", f"started {name} (pid {proc.pid})")
+        threading.Thread(target=self._stream, args=(name, proc), daemon=True).start()
+
+    def _stream(self, name: str, proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.say(name, line.rstrip())
+
+    def dead(self) -> tuple[str, int] | None:
+        for name, proc in self.procs.items():
+            code = proc.poll()
+            if code is not None:
+                return name, code
+        return None
+
+    def stop_all(self, timeout_s: float = 5.0) -> None:
+        for name in reversed(list(self.procs)):
+            proc = self.procs[name]
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for name in reversed(list(self.procs)):
+            proc = self.procs[name]
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.say("tt up", f"{name} did not stop within {timeout_s} s: killing pid {proc.pid}")
+                proc.kill()
+                proc.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tt up", description=__doc__)
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
+    parser.add_argument("--run-mode", choices=("realtime", "lockstep"), help="override sim_bridge.mode")
+    parser.add_argument("--duration", type=float, help="stop after this much sim time [s]")
+    args = parser.parse_args(argv)
+    log = make_logger("tt up")
+    try:
+        doc = load_deployment(args.config)
+        bus = bus_config(doc)
+        up = build(doc, "up", UpConfig.from_toml)
+    except ConfigError as exc:
+        print(f"tt up: {exc}", file=sys.stderr)
+        return 2
+    sim_args = []
+    if args.run_mode:
+        sim_args += ["--run-mode", args.run_mode]
+    if args.duration:
+        sim_args += ["--duration", str(args.duration)]
+    stack = Stack(args.config, {"sim_bridge": sim_args})
+    stopping = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stopping.set())
+    signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+
+    from runtime.bus import open_session
+
+    stack.start("router", "runtime.router")
+    session = None
+    try:
+        deadline = time.monotonic() + up.ready_timeout_s
+        while session is None:
+            try:
+                session = open_session(bus)
+            except ConnectionError:
+                if time.monotonic() > deadline or stack.dead():
+                    raise
+                time.sleep(0.2)
+        results = {"returned": 0, "balls": 0}
+
+        def on_outcome(sample: Any) -> None:
+            msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+            if msg.outcome == "bad_serve":
+                stack.say("tt up", f"ball {msg.ball_id}: bad serve (not counted)")
+                return
+            results["balls"] += 1
+            results["returned"] += msg.outcome == "returned"
+            rate = results["returned"] / results["balls"]
+            stack.say("tt up", f"ball {msg.ball_id}: {msg.outcome:10s} return rate {results['returned']}/"
+                               f"{results['balls']} ({100 * rate:.0f} %)")
+
+        session.declare_subscriber(keys.SIM_OUTCOME, on_outcome)
+        wanted = ["router"] + [s for s in up.services if available(SERVICES[s])]
+        for name in wanted[1:]:
+            stack.start(name, SERVICES[name])
+        for name in wanted:
+            while not any(r.ok is not None for r in session.liveliness().get(keys.alive_key(name), timeout=0.5)):
+                dead = stack.dead()
+                if dead:
+                    raise RuntimeError(f"{dead[0]} exited with code {dead[1]} before it was ready")
+                if time.monotonic() > deadline or stopping.is_set():
+                    raise RuntimeError(f"{name} did not come up within {up.ready_timeout_s} s")
+            stack.say("tt up", f"{name} is up")
+        missing = [s for s in up.services if not available(SERVICES[s])]
+        stack.say("tt up", "stack up: " + ", ".join(wanted) + (f" (not in this checkout: {', '.join(missing)})"
+                                                             if missing else "") + "; Ctrl-C stops it")
+        while not stopping.is_set():
+            dead = stack.dead()
+            if dead:
+                name, code = dead
+                if name == "sim_bridge" and code == 0:
+                    stack.say("tt up", "sim_bridge finished its run; stopping the stack")
+                    break
+                raise RuntimeError(f"{name} exited with code {code}; stopping the stack")
+            time.sleep(0.1)
+        return 0
+    except (RuntimeError, ConnectionError) as exc:
+        log.error(str(exc))
+        return 1
+    finally:
+        if session is not None:
+            session.close()
+        stack.stop_all()
+        stack.say("tt up", "stopped")

@@ -1,0 +1,102 @@
+"""`tt up` and the service lifecycle with real processes: ready, liveliness, clean stop, a dead service."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from .bus_harness import REPO, Processes, free_port, is_alive, session, wait_alive, write_config
+
+CONFIG = """
+[sim_bridge]
+mode = "realtime"
+render = false
+serve_period_s = 1.0
+
+[up]
+services = ["sim_bridge"]
+"""
+
+
+def start_up(cfg) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "runtime.cli", "up", "--config", str(cfg)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def read_until(proc: subprocess.Popen, pattern: str, timeout: float = 60.0) -> list[str]:
+    lines, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line.rstrip())
+        if re.search(pattern, line):
+            return lines
+    raise AssertionError(f"no line matching {pattern!r}; got:\n" + "\n".join(lines))
+
+
+def test_tt_up_starts_streams_and_stops_on_ctrl_c(tmp_path):
+    port = free_port()
+    cfg = write_config(tmp_path, port, CONFIG)
+    up = start_up(cfg)
+    try:
+        lines = read_until(up, r"stack up")
+        s = session(port)
+        assert is_alive(s, "sim_bridge")
+        lines += read_until(up, r"ball \d+: \w+ +return rate")  # the referee's outcomes with the running rate
+        assert any("[sim_bridge" in line and "ready" in line for line in lines)
+        pids = [int(m) for m in re.findall(r"started \w+ \(pid (\d+)\)", "\n".join(lines))]
+        up.send_signal(signal.SIGINT)
+        up.wait(15)
+        assert up.returncode == 0
+        time.sleep(0.5)
+        for pid in pids:
+            assert not os.path.exists(f"/proc/{pid}") or "Z" in open(f"/proc/{pid}/stat").read().split()[2]
+        s.close()
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+
+
+def test_tt_up_stops_everything_when_a_service_dies(tmp_path):
+    port = free_port()
+    cfg = write_config(tmp_path, port, CONFIG)
+    up = start_up(cfg)
+    try:
+        lines = read_until(up, r"stack up")
+        pid = int(re.search(r"started sim_bridge \(pid (\d+)\)", "\n".join(lines)).group(1))
+        os.kill(pid, signal.SIGKILL)  # a process tt up started for this test
+        rest = up.communicate(timeout=20)[0]
+        assert up.returncode == 1
+        assert "sim_bridge exited with code -9; stopping the stack" in rest
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+
+
+def test_a_service_stops_cleanly_within_2_s_on_sigterm_and_sigint(tmp_path):
+    port = free_port()
+    cfg = write_config(tmp_path, port, CONFIG)
+    procs = Processes(tmp_path)
+    procs.start("router", "runtime.router", "--config", str(cfg))
+    s = session(port)
+    try:
+        wait_alive(s, "router")
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            proc = procs.start("sim_bridge", "sim_bridge", "--config", str(cfg))
+            wait_alive(s, "sim_bridge")
+            t0 = time.monotonic()
+            proc.send_signal(sig)
+            assert proc.wait(5) == 0, procs.log("sim_bridge")
+            assert time.monotonic() - t0 < 2.0
+            assert not is_alive(s, "sim_bridge")
+    finally:
+        s.close()
+        procs.stop_all()
