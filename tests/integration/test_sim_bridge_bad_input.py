@@ -54,7 +54,8 @@ seed = 3
     procs.start("router", "runtime.router", "--config", str(cfg))
     s = session(port)
     outcomes, states = [], []
-    s.declare_subscriber(keys.SIM_OUTCOME, lambda x: outcomes.append(keys.decode(str(x.key_expr), x.payload.to_bytes())))
+    s.declare_subscriber(keys.SIM_OUTCOME,
+                         lambda x: outcomes.append(keys.decode(str(x.key_expr), x.payload.to_bytes())))
     s.declare_subscriber(keys.SIM_WAM_STATE, lambda x: states.append(1))
     try:
         wait_alive(s, "router")

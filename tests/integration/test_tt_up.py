@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from .bus_harness import REPO, Processes, free_port, is_alive, session, wait_alive, write_config
 
@@ -55,8 +56,9 @@ def test_tt_up_starts_streams_and_stops_on_ctrl_c(tmp_path):
         up.wait(15)
         assert up.returncode == 0
         time.sleep(0.5)
-        for pid in pids:
-            assert not os.path.exists(f"/proc/{pid}") or "Z" in open(f"/proc/{pid}/stat").read().split()[2]
+        for pid in pids:  # gone, or a zombie waiting to be reaped
+            stat = Path(f"/proc/{pid}/stat")
+            assert not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] == "Z"
         s.close()
     finally:
         if up.poll() is None:

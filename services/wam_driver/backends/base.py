@@ -1,0 +1,145 @@
+"""The one thing every arm backend is: a hardware interface with a lifecycle, as in ros2_control.
+
+    closed --open()--> open --activate()--> active --deactivate()--> open --close()--> closed
+
+- `open()` connects to the arm (a simulator session, a CAN bus) and reads its first state; nothing is
+  commanded yet. `read()` works in `open` and `active`, so the driver can see the arm before it drives it.
+- `activate()` puts the arm under torque control; from then on the driver must `write()` every control
+  period. `write()` works only in `active`.
+- `deactivate()` stops torque control (the arm goes to whatever the backend's safe idle is: the real WAM's
+  safety module idles it and its brakes hold; the fake simply stops applying torque).
+- `close()` releases everything. It is idempotent and deactivates first if needed, so it can sit in a
+  `finally` block (or use the backend as a context manager).
+
+A call in the wrong state raises LifecycleError that says what state the backend is in and what to call
+first; a backend that cannot run here raises BackendUnavailableError from `open()` naming what is missing.
+The safety rules (limits, clamping, watchdogs) are not here: they live above the backend, in the driver
+core, so they are the same in simulation and in the lab. A backend only checks that what it is given is
+7 finite numbers, and reports the torque it actually sent.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import NamedTuple, Self
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+N_JOINTS = 7
+BACKEND_STATES = ("closed", "open", "active")
+
+
+class BackendError(RuntimeError):
+    """Anything a backend cannot do."""
+
+
+class LifecycleError(BackendError):
+    """A backend method called in a state that does not allow it."""
+
+
+class BackendUnavailableError(BackendError):
+    """The backend cannot run on this machine; the message names what is missing."""
+
+
+class JointReading(NamedTuple):
+    """One measurement of the arm: unpacks as (stamp_ns, q, qd)."""
+
+    stamp_ns: int  #: measurement time [ns] (sim time in simulation, wall clock in the lab)
+    q: np.ndarray  #: joint angles [rad], joints 1..7
+    qd: np.ndarray  #: joint velocities [rad/s]
+
+
+class Backend(abc.ABC):
+    """Base class: the lifecycle checks live here, a backend implements the `_open` ... `_close` hooks."""
+
+    #: Registry name ('fake', 'sim', 'barrett'); error messages use it.
+    name: str = "backend"
+
+    def __init__(self) -> None:
+        self._state = "closed"
+
+    @property
+    def state(self) -> str:
+        """One of BACKEND_STATES."""
+        return self._state
+
+    # ---- lifecycle -----------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Connect to the arm; afterwards `read()` works and nothing is commanded."""
+        self._require("open", "closed")
+        self._open()
+        self._state = "open"
+
+    def activate(self) -> None:
+        """Start torque control: from now on `write()` must be called every control period."""
+        self._require("activate", "open")
+        self._activate()
+        self._state = "active"
+
+    def deactivate(self) -> None:
+        """Stop torque control and leave the arm in the backend's safe idle."""
+        self._require("deactivate", "active")
+        self._deactivate()
+        self._state = "open"
+
+    def close(self) -> None:
+        """Release the arm (deactivating first if needed). Calling it again does nothing."""
+        if self._state == "active":
+            self.deactivate()
+        if self._state == "open":
+            self._close()
+            self._state = "closed"
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- I/O -----------------------------------------------------------------------------------------
+    def read(self) -> JointReading:
+        """The latest measured state (stamp_ns, q [rad], qd [rad/s])."""
+        self._require("read", "open", "active")
+        stamp_ns, q, qd = self._read()
+        return JointReading(int(stamp_ns), np.array(q, dtype=float), np.array(qd, dtype=float))
+
+    def write(self, tau: ArrayLike) -> np.ndarray:
+        """Send joint torques tau [N m] for the next control period; returns the torques actually sent."""
+        self._require("write", "active")
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (N_JOINTS,) or not np.all(np.isfinite(tau)):
+            raise ValueError(f"{self.name}: write() needs {N_JOINTS} finite torques [N m], got {tau!r}")
+        return np.array(self._write(tau.copy()), dtype=float)
+
+    def _require(self, method: str, *states: str) -> None:
+        if self._state in states:
+            return
+        hint = {"closed": "call open() first", "open": "call activate() first",
+                "active": "call deactivate() first"}[self._state]
+        if method == "open" and self._state != "closed":
+            hint = "it is already open"
+        if method == "activate" and self._state == "active":
+            hint = "it is already active"
+        raise LifecycleError(f"{self.name} backend: {method}() needs state {' or '.join(map(repr, states))}, "
+                             f"but the backend is {self._state!r} ({hint})")
+
+    # ---- hooks for the implementations ---------------------------------------------------------------
+    @abc.abstractmethod
+    def _open(self) -> None: ...
+
+    def _activate(self) -> None:  # noqa: B027 -- optional hook: most backends need nothing here
+        """Put the arm under torque control."""
+
+    def _deactivate(self) -> None:  # noqa: B027 -- optional hook
+        """Leave torque control."""
+
+    def _close(self) -> None:  # noqa: B027 -- optional hook
+        """Release resources."""
+
+    @abc.abstractmethod
+    def _read(self) -> tuple[int, ArrayLike, ArrayLike]: ...
+
+    @abc.abstractmethod
+    def _write(self, tau: np.ndarray) -> ArrayLike: ...

@@ -1,0 +1,411 @@
+"""The driver's control core: trajectories in, one torque per control tick out. Pure: time is an argument.
+
+A node feeds it three things and publishes what `tick` returns:
+
+    core.on_trajectory(msg, now_ns) -> Verdict   a JointTrajectory from the planner
+    core.on_state(stamp_ns, q, qd)  -> bool      the arm's measured state from the backend
+    core.tick(now_ns)               -> Command   once per control period: tau to write (or None),
+                                                 WamState / WamStatus contents
+
+Trajectories. The core keeps a plan: trajectories, each in force from a time on. A new trajectory
+replaces the plan's future from its start t0 (or from now, if it starts in the past): the splice time
+t_s = max(t0, now). It is accepted only if it is well formed, still runs at t_s, joins what would be
+commanded at t_s without a jump (position and velocity within `splice_q_tol_rad`, `splice_qd_tol_rad_s`)
+and keeps the joint, speed and feed-forward torque limits from t_s on (services.wam_driver.safety).
+What "would be commanded at t_s" is the plan's trajectory at t_s if it covers t_s, otherwise the hold
+that the driver is in or will be in then. A future hold is a prediction (it will start from the measured
+state), so a trajectory checked against one is checked again, against the real hold, when it starts.
+
+Torque. tau = RNEA(q_d, qd_d, qdd_d) + damping qd_d + Kp (q_d - q) + Kd (qd_d - qd): the inverse
+dynamics of the model (rigid bodies and rotor armature, pin.rnea; the MJCF's viscous joint damping)
+does the work, the PD only corrects what the model gets wrong. Clamped to tau_max, every clamp counted.
+
+Holding (the command watchdog). When no trajectory covers the present -- before the first one, after
+one runs out, after a refusal with nothing running -- the core holds: the same control law on a quintic
+that brings the arm from its measured (q, qd) at the first such tick to rest, then gravity compensation
+plus PD on that posture. A trajectory that ends at time T is thus followed by a hold from the first tick
+after T, less than one control period later.
+
+Faults (the state watchdog and the measured limits). An arm state older than `state_timeout_ns`, a
+measured state far beyond the joint or speed limits, or time running backwards is a fault: tick returns
+no torque until `reset`. In the lab the backend's deactivation then hands the arm to the WAM's safety
+module.
+"""
+
+from __future__ import annotations
+
+import operator
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike
+
+from interfaces.messages import N_JOINTS, JointTrajectory, WamState, WamStatus
+from interfaces.trajectory import JointSample, eval_quintic, evaluate, quintic_coeffs, time_span_ns
+from services.arm_model import ArmModel, load_arm_model
+from services.wam_driver.config import DriverConfig
+from services.wam_driver.safety import TrajectoryChecker, clamp_torque, malformed_reason, state_fault
+
+REASON_MAX_BYTES = 256  #: WamStatus.reason limit
+COUNTER_NAMES = (
+    "ticks", "commands", "states", "states_refused",
+    "trajectories", "accepted", "completed",
+    "refused_malformed", "refused_fault", "refused_no_state", "refused_late", "refused_splice",
+    "refused_limits", "refused_torque", "refused_at_start",
+    "holds", "faults", "fault_state_timeout", "fault_state_limits", "fault_time", "fault_control", "resets",
+    "saturated_ticks", *(f"saturated_j{j}" for j in range(1, N_JOINTS + 1)),
+)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The answer to one trajectory."""
+
+    accepted: bool
+    reason: str  #: what happened, for logs and the status ("accepted trajectory 3 from ...", or why not)
+    seq: int | None  #: the trajectory's seq (None if it was too malformed to have one)
+
+
+@dataclass(frozen=True)
+class Command:
+    """Everything one tick decided: what to write to the backend and what to publish."""
+
+    stamp_ns: int  #: time of the tick [ns]
+    tau: np.ndarray | None  #: joint torques to write [N m], within tau_max; None: write nothing
+    state: str  #: one of WAM_STATES
+    reason: str  #: why the driver is in this state (and the latest refusal, if any), <= 256 bytes
+    counters: dict[str, int]  #: counter name -> count since start
+    q: np.ndarray | None = None  #: measured joint angles used [rad] (None before the first state)
+    qd: np.ndarray | None = None  #: measured joint velocities used [rad/s]
+    q_desired: np.ndarray | None = None  #: desired joint angles at stamp_ns [rad] (None without a command)
+    qd_desired: np.ndarray | None = None  #: desired joint velocities [rad/s]
+    tau_requested: np.ndarray | None = None  #: control law output before clamping [N m]
+    saturated: np.ndarray | None = None  #: per joint: was tau clamped to tau_max
+    trajectory_seq: int | None = None  #: seq of the trajectory being tracked (None when holding)
+
+    def wam_state(self, tau_sent: ArrayLike | None = None) -> WamState | None:
+        """WamState of this tick, with the torque the backend reports as sent; None if nothing was commanded."""
+        if self.q is None or self.q_desired is None:
+            return None
+        tau = self.tau if tau_sent is None else np.asarray(tau_sent, dtype=float)
+        return WamState(stamp_ns=self.stamp_ns, q=self.q, qd=self.qd, tau=tau, q_desired=self.q_desired,
+                        tracking_error=self.q_desired - self.q)
+
+    def wam_status(self) -> WamStatus:
+        return WamStatus(stamp_ns=self.stamp_ns, state=self.state, reason=self.reason, counters=self.counters)
+
+
+@dataclass
+class _Entry:
+    """One trajectory of the plan, in force from from_ns until the next entry's from_ns."""
+
+    traj: JointTrajectory
+    from_ns: int
+    end_ns: int
+    seq: int
+    recheck: bool  #: its splice was checked against a predicted hold: check again when it starts
+    started: bool = False
+
+
+@dataclass
+class _Hold:
+    """A quintic from (q0, qd0) at t0_ns to rest at q_target, then rest there."""
+
+    t0_ns: int
+    coeffs: np.ndarray  #: (6, 7)
+    duration_ns: int
+    q_target: np.ndarray
+    reason: str
+    _rest: JointSample = field(init=False)
+
+    def __post_init__(self) -> None:
+        zero = np.zeros(N_JOINTS)
+        self._rest = (self.q_target, zero, zero)
+
+    def at(self, t_ns: int) -> JointSample:
+        dt_ns = t_ns - self.t0_ns
+        if dt_ns >= self.duration_ns:
+            return self._rest
+        return eval_quintic(self.coeffs, max(dt_ns, 0) / 1e9)
+
+
+def _truncate(text: str, limit: int = REASON_MAX_BYTES) -> str:
+    data = text.encode("utf-8")
+    if len(data) <= limit:
+        return text
+    return data[:limit - 3].decode("utf-8", errors="ignore") + "..."
+
+
+class DriverCore:
+    """Trajectory tracking with safety for the 7-DoF WAM; see the module docstring for the rules."""
+
+    def __init__(self, config: DriverConfig | None = None, arm: ArmModel | None = None) -> None:
+        """config: defaults if None; arm: a loaded model to share (default: load config.model_path)."""
+        self.config = config = config if config is not None else DriverConfig()
+        self.arm = arm = arm if arm is not None else load_arm_model(config.model_path)
+        self._model = arm.model
+        self._data = arm.model.createData()
+        self._damping = arm.model.damping.copy()
+        self._kp = np.array(config.kp)
+        self._kd = np.array(config.kd)
+        self._tau_max = arm.tau_max.copy()
+        self.checker = TrajectoryChecker(arm, config)
+        self._hold_lo = self.checker.q_lo
+        self._hold_hi = self.checker.q_hi
+        self._counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self._sat_keys = tuple(f"saturated_j{j}" for j in range(1, N_JOINTS + 1))
+        self._entries: list[_Entry] = []
+        self._hold: _Hold | None = None
+        self._fault: str | None = None
+        self._refusal: str | None = None
+        self._state_stamp_ns: int | None = None
+        self._q = np.zeros(N_JOINTS)
+        self._qd = np.zeros(N_JOINTS)
+        self._last_tick_ns: int | None = None
+
+    # ---- inputs --------------------------------------------------------------------------------------
+    def on_state(self, stamp_ns: int, q: ArrayLike, qd: ArrayLike) -> bool:
+        """Take a measured state (stamp_ns [ns], q [rad], qd [rad/s]); False (and counted) if refused."""
+        self._counters["states"] += 1
+        q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+        if (isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer)
+                or q.shape != (N_JOINTS,) or qd.shape != (N_JOINTS,)
+                or not (np.isfinite(q).all() and np.isfinite(qd).all())
+                or (self._state_stamp_ns is not None and stamp_ns < self._state_stamp_ns)):
+            self._counters["states_refused"] += 1
+            return False
+        self._state_stamp_ns = int(stamp_ns)
+        self._q, self._qd = q.copy(), qd.copy()
+        return True
+
+    def on_trajectory(self, msg: JointTrajectory, now_ns: int) -> Verdict:
+        """Check a trajectory and, if it passes, splice it into the plan from max(its start, now_ns)."""
+        now_ns = operator.index(now_ns)
+        self._counters["trajectories"] += 1
+        reason = malformed_reason(msg)
+        if reason is not None:
+            return self._refuse("malformed", None, f"malformed: {reason}")
+        seq = msg.seq
+        if self._fault is not None:
+            return self._refuse("fault", seq, f"driver in fault ({self._fault}): reset first")
+        if self._state_stamp_ns is None:
+            return self._refuse("no_state", seq, "no arm state yet: nothing to join the trajectory to")
+        t0_ns, end_ns = time_span_ns(msg)
+        if end_ns < now_ns:
+            return self._refuse("late", seq, f"ended {(now_ns - end_ns) / 1e6:.1f} ms before now")
+        t_s = max(t0_ns, now_ns)
+        q_ref, qd_ref, predicted, what = self._reference_at(t_s, now_ns)
+        q_new, qd_new, _ = evaluate(msg, t_s)
+        jump = self._splice_jump(q_new, qd_new, q_ref, qd_ref)
+        if jump is not None:
+            return self._refuse("splice", seq, f"jump at its start {(t_s - t0_ns) / 1e9:.3f} s: {jump} vs {what}")
+        limit = self.checker.check(msg, t_s)
+        if limit is not None:
+            kind, reason = limit
+            return self._refuse(kind, seq, reason)
+        self._entries = [e for e in self._entries if e.from_ns < t_s]
+        self._entries.append(_Entry(msg, t_s, end_ns, seq, recheck=predicted))
+        self._counters["accepted"] += 1
+        self._refusal = None
+        return Verdict(True, f"accepted trajectory {seq} from t = {t_s} ns (its {(t_s - t0_ns) / 1e9:.3f} s) "
+                             f"to {end_ns} ns", seq)
+
+    def reset(self) -> None:
+        """Leave a fault (or restart after the clock was reset): drop the plan and the last state.
+
+        The core is then idle until the next state arrives, and holds where the arm is from the next tick.
+        Counters keep counting.
+        """
+        self._counters["resets"] += 1
+        self._fault = None
+        self._refusal = None
+        self._entries.clear()
+        self._hold = None
+        self._last_tick_ns = None
+        self._state_stamp_ns = None
+
+    # ---- the control tick ----------------------------------------------------------------------------
+    def tick(self, now_ns: int) -> Command:
+        """One control period at now_ns [ns]: the torque to write and the driver's state."""
+        now_ns = operator.index(now_ns)
+        c = self._counters
+        c["ticks"] += 1
+        if self._fault is None and self._last_tick_ns is not None and now_ns < self._last_tick_ns:
+            self._set_fault("fault_time", f"time went backwards: tick at {now_ns} ns after one at "
+                                          f"{self._last_tick_ns} ns")
+        self._last_tick_ns = now_ns
+        if self._fault is not None:
+            return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
+        if self._state_stamp_ns is None:
+            return self._no_torque(now_ns, "idle", "waiting for the first arm state")
+        age_ns = now_ns - self._state_stamp_ns
+        if age_ns > self.config.state_timeout_ns:
+            self._set_fault("fault_state_timeout", f"arm state is {age_ns / 1e6:.1f} ms old (limit "
+                                                   f"{self.config.state_timeout_ns / 1e6:g} ms)")
+            return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
+        reason = state_fault(self._q, self._qd, self.arm, self.config)
+        if reason is not None:
+            self._set_fault("fault_state_limits", reason)
+            return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
+
+        sample, entry = self._desired(now_ns)
+        q_d, qd_d, qdd_d = sample
+        q, qd = self._q, self._qd
+        tau_ff = pin.rnea(self._model, self._data, q_d, qd_d, qdd_d) + self._damping * qd_d
+        tau_req = tau_ff + self._kp * (q_d - q) + self._kd * (qd_d - qd)
+        if not np.isfinite(tau_req).all():  # cannot happen with checked inputs; never send it if it does
+            self._set_fault("fault_control", "control law produced a non-finite torque")
+            return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
+        tau, saturated = clamp_torque(tau_req, self._tau_max)
+        c["commands"] += 1
+        if saturated.any():
+            c["saturated_ticks"] += 1
+            for j in np.flatnonzero(saturated):
+                c[self._sat_keys[j]] += 1
+        if entry is not None:
+            state, why, seq = "active", f"tracking trajectory {entry.seq}", entry.seq
+        else:
+            state, why, seq = "holding", self._hold.reason, None
+        return Command(now_ns, tau, state, self._with_refusal(why), dict(c), q.copy(), qd.copy(),
+                       np.array(q_d), np.array(qd_d), tau_req, saturated, seq)
+
+    # ---- status --------------------------------------------------------------------------------------
+    @property
+    def state(self) -> str:
+        """The driver state (one of WAM_STATES) as of the last tick, updated by faults and resets."""
+        return self._state_and_reason()[0]
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self._counters)
+
+    def status(self, now_ns: int) -> WamStatus:
+        """A WamStatus stamped now_ns, e.g. to publish right after a refusal without waiting for a tick."""
+        state, reason = self._state_and_reason()
+        return WamStatus(stamp_ns=now_ns, state=state, reason=self._with_refusal(reason), counters=self.counters)
+
+    def _state_and_reason(self) -> tuple[str, str]:
+        if self._fault is not None:
+            return "fault", f"fault: {self._fault}"
+        if self._state_stamp_ns is None or self._last_tick_ns is None:
+            return "idle", "waiting for the first arm state and tick"
+        if self._hold is not None:
+            return "holding", self._hold.reason
+        if self._entries:
+            return "active", f"tracking trajectory {self._entries[0].seq}"
+        return "holding", "holding"
+
+    # ---- internals -----------------------------------------------------------------------------------
+    def _desired(self, now_ns: int) -> tuple[JointSample, _Entry | None]:
+        """Desired (q, qd, qdd) at now_ns and the plan entry it comes from (None: holding)."""
+        entries = self._entries
+        while len(entries) > 1 and entries[1].from_ns <= now_ns:
+            entries.pop(0)
+        if entries and entries[0].from_ns <= now_ns:
+            entry = entries[0]
+            if not entry.started:
+                refused = self._recheck(entry, now_ns)
+                if refused:
+                    entries.clear()
+                else:
+                    entry.started = True
+            if entries:
+                sample = evaluate(entry.traj, now_ns)
+                if sample is not None:
+                    self._hold = None
+                    return sample, entry
+                entries.pop(0)
+                self._counters["completed"] += 1
+                reason = f"holding: trajectory {entry.seq} ended at {entry.end_ns} ns"
+                if self._hold is None:
+                    self._start_hold(now_ns, reason)
+                else:  # it ended between two ticks without ever running: keep holding, smoothly
+                    self._hold.reason = reason
+        if self._hold is None:
+            what = "no trajectory yet" if self._counters["accepted"] == 0 else "no trajectory covers now"
+            self._start_hold(now_ns, f"holding: {what}")
+        return self._hold.at(now_ns), None
+
+    def _recheck(self, entry: _Entry, now_ns: int) -> bool:
+        """At an entry's first tick: if it was joined to a predicted hold, check it against the real one."""
+        if not entry.recheck or self._hold is None:
+            return False
+        q_ref, qd_ref, _ = self._hold.at(now_ns)
+        sample = evaluate(entry.traj, now_ns)
+        if sample is None:
+            return False  # ran out already; the caller handles it as finished
+        jump = self._splice_jump(sample[0], sample[1], q_ref, qd_ref)
+        if jump is None:
+            return False
+        self._refuse("at_start", entry.seq, f"jump when it started at {now_ns} ns: {jump} vs the hold")
+        return True
+
+    def _start_hold(self, now_ns: int, reason: str) -> None:
+        self._hold = self._make_hold(now_ns, self._q, self._qd, reason)
+        self._counters["holds"] += 1
+
+    def _make_hold(self, t0_ns: int, q: np.ndarray, qd: np.ndarray, reason: str) -> _Hold:
+        """Quintic from (q, qd, 0) to rest at q + qd T / 2 (inside the limits), peak deceleration capped."""
+        cfg = self.config
+        T = max(cfg.hold_min_duration_s, 1.5 * float(np.abs(qd).max()) / cfg.hold_decel_rad_s2)
+        T = round(T * 1e9) / 1e9
+        lo, hi = np.minimum(q, self._hold_lo), np.maximum(q, self._hold_hi)
+        q_target = np.clip(q + qd * T / 2, lo, hi)
+        zero = np.zeros(N_JOINTS)
+        coeffs = quintic_coeffs(q, qd, zero, q_target, zero, zero, T)
+        return _Hold(t0_ns, coeffs, round(T * 1e9), q_target, reason)
+
+    def _reference_at(self, t_s: int, now_ns: int) -> tuple[np.ndarray, np.ndarray, bool, str]:
+        """What would be commanded at t_s without a new trajectory: (q, qd, is it a prediction, what)."""
+        eff = None
+        for e in self._entries:
+            if e.from_ns <= t_s:
+                eff = e
+        if eff is not None:
+            sample = evaluate(eff.traj, t_s)
+            if sample is not None:
+                return sample[0], sample[1], False, f"trajectory {eff.seq}"
+            q_end, qd_end, _ = evaluate(eff.traj, eff.end_ns)
+            hold = self._make_hold(eff.end_ns, q_end, qd_end, "")
+            q, qd, _ = hold.at(t_s)
+            return q, qd, True, f"the hold after trajectory {eff.seq}"
+        if self._hold is not None:
+            q, qd, _ = self._hold.at(t_s)
+            return q, qd, False, "the hold"
+        hold = self._make_hold(max(now_ns, self._state_stamp_ns), self._q, self._qd, "")
+        q, qd, _ = hold.at(t_s)
+        return q, qd, True, "the hold at the measured state"
+
+    def _splice_jump(self, q_new: np.ndarray, qd_new: np.ndarray, q_ref: np.ndarray,
+                     qd_ref: np.ndarray) -> str | None:
+        dq, dqd = np.abs(q_new - q_ref), np.abs(qd_new - qd_ref)
+        tol_q, tol_qd = self.config.splice_q_tol_rad, self.config.splice_qd_tol_rad_s
+        if (dq > tol_q).any():
+            j = int(np.argmax(dq))
+            return f"joint {j + 1} position differs by {dq[j]:.2e} rad (tolerance {tol_q:g} rad)"
+        if (dqd > tol_qd).any():
+            j = int(np.argmax(dqd))
+            return f"joint {j + 1} velocity differs by {dqd[j]:.2e} rad/s (tolerance {tol_qd:g} rad/s)"
+        return None
+
+    def _refuse(self, kind: str, seq: int | None, reason: str) -> Verdict:
+        self._counters[f"refused_{kind}"] += 1
+        text = f"refused trajectory {seq if seq is not None else '?'}: {reason}"
+        self._refusal = text
+        return Verdict(False, _truncate(text), seq)
+
+    def _set_fault(self, counter: str, reason: str) -> None:
+        self._counters["faults"] += 1
+        self._counters[counter] += 1
+        self._fault = reason
+        self._entries.clear()
+        self._hold = None
+
+    def _with_refusal(self, reason: str) -> str:
+        return _truncate(reason if self._refusal is None else f"{reason}; last: {self._refusal}")
+
+    def _no_torque(self, now_ns: int, state: str, reason: str) -> Command:
+        has_state = self._state_stamp_ns is not None
+        return Command(now_ns, None, state, self._with_refusal(reason), dict(self._counters),
+                       self._q.copy() if has_state else None, self._qd.copy() if has_state else None)
