@@ -2,7 +2,8 @@
 
 Every control tick k at sim time t_k it publishes the clock and the arm state (seq k), then applies a
 torque and steps: in **realtime** the latest torque received (zero before the first), paced to the wall
-clock; in **lockstep** exactly the JointTorque that answers tick k, waiting for it. Frames rendered during
+clock, with the arm's brakes on before the first torque and when torques stop for 50 ms; in **lockstep**
+exactly the JointTorque that answers tick k, waiting for it. Frames rendered during
 the step go out as CameraFrames; referee outcomes, ball truth every tick, calibrations at start and at
 1 Hz of sim time.
 
@@ -47,6 +48,8 @@ from runtime.service import Service
 MODES = ("realtime", "lockstep")
 PARTICIPANTS = ("wam_driver", "planner")
 CALIBRATION_PERIOD_NS = 1_000_000_000
+#: Realtime: with no torque for this long the simulated arm's brakes engage [ns].
+BRAKE_AFTER_NS = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,7 @@ class _Inbox:
         self.cond = threading.Condition()
         self.torques: dict[int, np.ndarray] = {}
         self.latest_torque: np.ndarray | None = None
+        self.latest_torque_received = False
         self.answered_obs_seq = -1
         self.trajectory_seq_by_obs: deque[tuple[int, int | None]] = deque()
         self.serves: deque[ServeCommand] = deque()
@@ -104,6 +108,7 @@ class _Inbox:
         with self.cond:
             self.torques[msg.seq] = np.asarray(msg.tau)
             self.latest_torque = np.asarray(msg.tau)
+            self.latest_torque_received = True
             self.cond.notify_all()
 
     def on_planner_status(self, _key: str, msg: PlannerStatus) -> None:
@@ -152,6 +157,7 @@ class SimBridge:
         self._auto_served = 0
         self._next_auto_serve_ns = int(config.first_serve_s * 1e9)
         self._next_calibration_ns = 0
+        self._last_torque_ns = 0
         self.ticks = 0
         self.realtime_lag_ns = 0  #: how far behind the wall clock the loop ended (realtime)
 
@@ -181,9 +187,7 @@ class SimBridge:
             if lockstep and "wam_driver" in cfg.wait_for:
                 tau = self._wait_for_torque(self.ticks)
             else:
-                with self.inbox.cond:
-                    tau = self.inbox.latest_torque
-                tau = np.zeros(7) if tau is None else tau
+                tau = self._latest_torque(t_k)
             result = self.world.step(tau)
             self.ticks += 1
             self._publish_step(result)
@@ -194,6 +198,18 @@ class SimBridge:
                 else:
                     self.realtime_lag_ns = -ahead_ns
         self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
+
+    def _latest_torque(self, t_k: int) -> np.ndarray | None:
+        """Realtime: the latest torque, or None (the arm's brakes) before the first one and when torques
+        have stopped for BRAKE_AFTER_NS: the simulated WAM idles like the real one when nobody commands it."""
+        with self.inbox.cond:
+            if self.inbox.latest_torque_received:
+                self.inbox.latest_torque_received = False
+                self._last_torque_ns = t_k
+            tau = self.inbox.latest_torque
+        if tau is None or t_k - self._last_torque_ns > BRAKE_AFTER_NS:
+            return None
+        return tau
 
     def _serve_due(self, t_k: int) -> None:
         with self.inbox.cond:

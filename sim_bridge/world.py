@@ -186,16 +186,28 @@ class SimWorld:
         self._set_ball(P_BALL_PARKED_W, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
     # ---- stepping ------------------------------------------------------------------------------------
-    def step(self, tau: np.ndarray) -> StepResult:
-        """Apply joint torques `tau` [N m] (clamped to the actuator limits) for one control period."""
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != (7,) or not np.all(np.isfinite(tau)):
-            raise ValueError(f"tau must be 7 finite torques [N m], got {tau!r}")
-        self._tau_applied = np.clip(tau, -self.tau_max, self.tau_max)
+    def step(self, tau: np.ndarray | None) -> StepResult:
+        """Apply joint torques `tau` [N m] (clamped to the actuator limits) for one control period.
+
+        `tau = None` engages the arm's brakes instead: the joints stay where they are, as a real WAM's do
+        while its safety module idles it (nothing is commanding it).
+        """
+        braked = tau is None
+        if braked:
+            self._tau_applied = np.zeros(7)
+            q_braked = self.data.qpos[self._arm_qpos].copy()
+        else:
+            tau = np.asarray(tau, dtype=float)
+            if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+                raise ValueError(f"tau must be 7 finite torques [N m] or None (brakes), got {tau!r}")
+            self._tau_applied = np.clip(tau, -self.tau_max, self.tau_max)
         self.data.ctrl[:] = self._tau_applied
         outcomes, self._pending_outcomes = self._pending_outcomes, []
         frames: list[Frame] = []
         for _ in range(self._substeps):
+            if braked:
+                self.data.qpos[self._arm_qpos] = q_braked
+                self.data.qvel[self._arm_dof] = 0.0
             mujoco.mj_step(self.model, self.data)
             self._steps += 1
             if self._in_play or self.referee.active:

@@ -158,6 +158,7 @@ class DriverCore:
         self._entries: list[_Entry] = []
         self._hold: _Hold | None = None
         self._fault: str | None = None
+        self._fault_kind = ""
         self._refusal: str | None = None
         self._state_stamp_ns: int | None = None
         self._q = np.zeros(N_JOINTS)
@@ -395,10 +396,16 @@ class DriverCore:
         self._refusal = text
         return Verdict(False, _truncate(text), seq)
 
+    @property
+    def fault_kind(self) -> str | None:
+        """The counter name of the present fault ('fault_state_timeout', 'fault_state_limits', ...), or None."""
+        return self._fault_kind if self._fault is not None else None
+
     def _set_fault(self, counter: str, reason: str) -> None:
         self._counters["faults"] += 1
         self._counters[counter] += 1
         self._fault = reason
+        self._fault_kind = counter
         self._entries.clear()
         self._hold = None
 

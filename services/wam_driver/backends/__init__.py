@@ -1,4 +1,4 @@
-"""Backend registry: a backend is chosen by name in the config ('fake', 'barrett'; 'sim' joins later).
+"""Backend registry: a backend is chosen by name in the config ('fake', 'sim', 'barrett').
 
 Entries are "module:Class" strings imported only when the backend is created, so naming a backend in a
 config never imports what another backend needs (Zenoh for 'sim', libbarrett for 'barrett').
@@ -38,6 +38,7 @@ __all__ = [
 _REGISTRY: dict[str, str] = {
     "fake": "services.wam_driver.backends.fake:FakeBackend",
     "barrett": "services.wam_driver.backends.barrett:BarrettBackend",
+    "sim": "services.wam_driver.backends.sim:SimBackend",
 }
 
 

@@ -105,6 +105,15 @@ class Backend(abc.ABC):
         stamp_ns, q, qd = self._read()
         return JointReading(int(stamp_ns), np.array(q, dtype=float), np.array(qd, dtype=float))
 
+    def wait_for_state(self, timeout_s: float) -> bool:
+        """Block until the arm has a state newer than the last `read()`; False on timeout.
+
+        A clocked backend (the simulator's tick, the real WAM's CAN cycle) paces the driver's loop through
+        this. The default is for backends whose state is always current (the fake, advanced by its caller).
+        """
+        self._require("wait_for_state", "open", "active")
+        return True
+
     def write(self, tau: ArrayLike) -> np.ndarray:
         """Send joint torques tau [N m] for the next control period; returns the torques actually sent."""
         self._require("write", "active")

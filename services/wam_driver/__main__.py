@@ -1,0 +1,5 @@
+import sys
+
+from services.wam_driver.node import main
+
+sys.exit(main())

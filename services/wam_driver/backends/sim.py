@@ -1,0 +1,95 @@
+"""`sim`: the simulated arm of sim_bridge over Zenoh.
+
+sim_bridge publishes the arm's state once per control tick (ArmState on tt/sim/wam/state) and applies the
+JointTorque that answers it (tt/sim/wam/torque, same seq). The backend is clocked by those ticks:
+`wait_for_state` returns when a new tick has arrived, `read` gives it, `write` answers it. In lockstep the
+tick also names the trajectory the driver must hold before answering (`required_trajectory_seq`); the
+node enforces that barrier, since the backend knows nothing about trajectories.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from interfaces import keys
+from interfaces.messages import ArmState, JointTorque
+from services.wam_driver.backends.base import Backend, BackendUnavailableError
+
+if TYPE_CHECKING:
+    from runtime.service import Service
+    from services.wam_driver.config import DriverConfig
+
+
+class SimBackend(Backend):
+    """The arm of sim_bridge, through the node's bus session."""
+
+    name = "sim"
+
+    def __init__(self, config: DriverConfig, *, service: Service | None = None, first_state_timeout_s: float = 30.0,
+                 lockstep: bool = False) -> None:
+        super().__init__()
+        if service is None:
+            raise ValueError("sim backend: needs the node's bus service (service=...)")
+        self._service = service
+        self._first_state_timeout_s = float(first_state_timeout_s)
+        self._lockstep = bool(lockstep)
+        self._cond = threading.Condition()
+        self._latest: ArmState | None = None
+        self._read_seq = -1
+        self._current: ArmState | None = None
+        self._publisher: Any = None
+
+    @property
+    def required_trajectory_seq(self) -> int | None:
+        """Lockstep barrier of the tick last read: the trajectory the driver must hold to answer it."""
+        return None if self._current is None else self._current.trajectory_seq
+
+    def _on_state(self, _key: str, msg: ArmState) -> None:
+        with self._cond:
+            if self._latest is not None and msg.seq <= self._latest.seq and msg.stamp_ns >= self._latest.stamp_ns:
+                return  # a duplicate or older tick
+            self._latest = msg
+            self._cond.notify_all()
+
+    def _open(self) -> None:
+        self._publisher = self._service.publisher(keys.SIM_WAM_TORQUE, block=self._lockstep)
+        self._service.subscribe(keys.SIM_WAM_STATE, self._on_state)
+        if self._lockstep:
+            return  # the first tick comes only once the driver is on the bus (sim_bridge waits for it)
+        deadline = time.monotonic() + self._first_state_timeout_s
+        with self._cond:
+            while self._latest is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._service.stopping.is_set():
+                    raise BackendUnavailableError(f"sim backend: no arm state on {keys.SIM_WAM_STATE} within "
+                                                  f"{self._first_state_timeout_s} s: is sim_bridge running?")
+                self._cond.wait(min(remaining, 0.1))
+
+    def wait_for_state(self, timeout_s: float) -> bool:
+        self._require("wait_for_state", "open", "active")
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._latest is None or self._latest.seq == self._read_seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+        return True
+
+    def _read(self) -> tuple[int, np.ndarray, np.ndarray]:
+        with self._cond:
+            msg = self._latest
+        assert msg is not None  # open() waited for the first state
+        self._current = msg
+        self._read_seq = msg.seq
+        return msg.stamp_ns, np.asarray(msg.q), np.asarray(msg.qd)
+
+    def _write(self, tau: np.ndarray) -> np.ndarray:
+        msg = self._current
+        assert msg is not None
+        self._publisher.put(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=tau))
+        return tau

@@ -1,0 +1,132 @@
+"""The wam_driver process: the driver core between the planner's trajectories and an arm backend.
+
+Loop: wait for the arm's next state (the backend is clocked by the arm), take in the trajectories that
+arrived, tick the core, write its torque, publish WamState every tick and WamStatus at 10 Hz and on every
+change. If no state comes for `state_timeout_ns` of wall time (realtime), the core is ticked at the
+extrapolated time, its state watchdog trips, and no torque is sent; when states come back (a stall, not a
+dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. In lockstep a tick that names a
+trajectory the driver does not hold yet waits for it (docs/interfaces.md, "Lockstep").
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+from interfaces import keys
+from interfaces.messages import JointTrajectory
+from runtime.bus import add_bus_arguments, bus_from_arguments
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.service import Service
+from services.wam_driver.backends import BackendError, create_backend
+from services.wam_driver.config import DriverConfig
+from services.wam_driver.core import DriverCore
+
+STATUS_PERIOD_TICKS = 50  # 10 Hz at 500 Hz
+
+
+class DriverNode:
+    def __init__(self, config: DriverConfig, service: Service, lockstep: bool) -> None:
+        self.config = config
+        self.service = service
+        self.lockstep = lockstep
+        self.core = DriverCore(config)
+        options = {"service": service, "lockstep": lockstep} if config.backend == "sim" else {}
+        self.backend = create_backend(config, **options)
+        self._trajectories: queue.Queue[JointTrajectory] = queue.Queue()
+        self._received_seq = -1
+        self._received = threading.Condition()
+        self._pub_state = service.publisher(keys.WAM_STATE)
+        self._pub_status = service.publisher(keys.WAM_STATUS, block=True)
+        service.subscribe(keys.PLANNER_TRAJECTORY, self._on_trajectory)
+
+    def _on_trajectory(self, _key: str, msg: JointTrajectory) -> None:
+        self._trajectories.put(msg)
+        with self._received:
+            self._received_seq = max(self._received_seq, msg.seq)
+            self._received.notify_all()
+
+    def _wait_for_trajectory(self, seq: int, timeout_s: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._received:
+            while self._received_seq < seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self.service.stopping.is_set():
+                    return False
+                self._received.wait(min(remaining, 0.1))
+        return True
+
+    def run(self) -> None:
+        backend, core, service = self.backend, self.core, self.service
+        backend.open()
+        backend.activate()
+        service.ready(backend=backend.name, mode="lockstep" if self.lockstep else "realtime")
+        timeout_s = 5.0 if self.lockstep else self.config.state_timeout_ns / 1e9
+        last_stamp, last_wall, ticks, last_state = None, time.monotonic_ns(), 0, ""
+        try:
+            while not service.stopping.is_set():
+                fresh = backend.wait_for_state(timeout_s)
+                if fresh:
+                    if core.fault_kind == "fault_state_timeout":
+                        # the arm's state stream stalled and came back: re-arm and hold where the arm is
+                        core.reset()
+                        service.count("stale_state_recoveries")
+                        service.warning("arm state is back after a stall: holding")
+                    reading = backend.read()
+                    last_stamp, last_wall = reading.stamp_ns, time.monotonic_ns()
+                    core.on_state(reading.stamp_ns, reading.q, reading.qd)
+                    now_ns = reading.stamp_ns
+                    required = getattr(backend, "required_trajectory_seq", None)
+                    if required is not None and not self._wait_for_trajectory(required):
+                        service.warning("lockstep: trajectory never arrived", seq=required)
+                elif last_stamp is None or self.lockstep:
+                    continue  # nothing to answer
+                else:  # realtime and the arm went silent: let the state watchdog judge at the wall-clock time
+                    now_ns = last_stamp + time.monotonic_ns() - last_wall
+                while not self._trajectories.empty():
+                    msg = self._trajectories.get()
+                    verdict = core.on_trajectory(msg, now_ns)
+                    if not verdict.accepted:
+                        service.warning("trajectory refused", seq=msg.seq, reason=verdict.reason)
+                command = core.tick(now_ns)
+                sent = backend.write(command.tau) if command.tau is not None and fresh else None
+                state_msg = command.wam_state(sent)
+                if state_msg is not None:
+                    self._pub_state.put(state_msg)
+                ticks += 1
+                if command.state != last_state or ticks % STATUS_PERIOD_TICKS == 0:
+                    if command.state != last_state:
+                        service.info("state", state=command.state, reason=command.reason)
+                    self._pub_status.put(command.wam_status())
+                    last_state = command.state
+        finally:
+            backend.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.wam_driver", description=__doc__)
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        doc = load_deployment(args.config)
+        bus = bus_from_arguments(bus_config(doc), args)
+        config = build(doc, "wam_driver", DriverConfig.from_toml)
+        lockstep = doc.get("sim_bridge", {}).get("mode", "realtime") == "lockstep"
+    except ConfigError as exc:
+        print(f"wam_driver: {exc}", file=sys.stderr)
+        return 2
+    service = Service("wam_driver", bus)
+    service.install_signal_handlers()
+    try:
+        DriverNode(config, service, lockstep).run()
+    except BackendError as exc:
+        service.log.error(str(exc))
+        return 1
+    finally:
+        service.close()
+    return 0
