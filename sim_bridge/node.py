@@ -197,6 +197,7 @@ class SimBridge:
                     time.sleep(ahead_ns / 1e9)
                 else:
                     self.realtime_lag_ns = -ahead_ns
+                    self.service.count("realtime_ticks_late")
         self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
 
     def _latest_torque(self, t_k: int) -> np.ndarray | None:
@@ -206,6 +207,8 @@ class SimBridge:
             if self.inbox.latest_torque_received:
                 self.inbox.latest_torque_received = False
                 self._last_torque_ns = t_k
+            elif self.inbox.latest_torque is not None:
+                self.service.count("realtime_ticks_without_new_torque")  # the driver missed this tick
             tau = self.inbox.latest_torque
         if tau is None or t_k - self._last_torque_ns > BRAKE_AFTER_NS:
             return None

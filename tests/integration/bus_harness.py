@@ -69,6 +69,18 @@ def session(port: int) -> zenoh.Session:
     return open_session(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
 
 
+def session_when_up(port: int, timeout: float = 20.0) -> zenoh.Session:
+    """A session, retried while the router process is still starting."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return session(port)
+        except ConnectionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
 def wait_alive(s: zenoh.Session, service: str, timeout: float = 30.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -1,8 +1,8 @@
 """Every backend that can run here obeys the same lifecycle and I/O contract (ros2_control style).
 
-To add a backend (the lead's `sim`), add a Harness to HARNESSES: how to build it and how to let one
-control period pass (for `fake` the test advances time itself; for `sim` it would wait for the next
-state from sim_bridge). Each test then runs against it unchanged.
+A Harness says how to build a backend and how to let one control period pass: for `fake` the test
+advances time itself; for `sim` it waits for the next tick of a real sim_bridge process (realtime, no
+rendering) on a private loopback port. Each test runs against every harness unchanged.
 """
 
 from __future__ import annotations
@@ -14,10 +14,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from runtime.bus import BusConfig
+from runtime.service import Service
 from services.arm_model import load_arm_model
 from services.wam_driver.backends import Backend, JointReading, LifecycleError, create_backend
 from services.wam_driver.backends.fake import FakeBackend
 from services.wam_driver.config import DriverConfig
+from tests.integration.bus_harness import Processes, free_port, session_when_up, wait_alive, write_config
 
 ARM = load_arm_model()
 
@@ -33,14 +36,42 @@ def _fake_advance(backend: Backend) -> None:
     backend.advance()
 
 
-HARNESSES: dict[str, Harness] = {
-    "fake": Harness(make=lambda: FakeBackend(DriverConfig(), arm=ARM), advance=_fake_advance),
-}
+def _sim_advance(backend: Backend) -> None:
+    assert backend.wait_for_state(2.0), "no tick from sim_bridge within 2 s"
 
 
-@pytest.fixture(params=sorted(HARNESSES))
+@pytest.fixture(scope="module")
+def sim_service(tmp_path_factory):
+    """A router and a sim_bridge as real processes, and a bus service for the backend to use."""
+    tmp = tmp_path_factory.mktemp("sim_backend")
+    port = free_port()
+    cfg = write_config(tmp, port, '[sim_bridge]\nmode = "realtime"\nrender = false\n')
+    procs = Processes(tmp)
+    procs.start("router", "runtime.router", "--config", str(cfg))
+    service = None
+    try:
+        probe = session_when_up(port)
+        wait_alive(probe, "router")
+        probe.close()
+        service = Service("conformance", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        procs.start("sim_bridge", "sim_bridge", "--config", str(cfg))
+        wait_alive(service.session, "sim_bridge")
+        yield service
+    finally:
+        if service is not None:
+            service.close()
+        procs.stop_all()
+
+
+HARNESSES = ("fake", "sim")
+
+
+@pytest.fixture(params=HARNESSES)
 def harness(request) -> Harness:
-    return HARNESSES[request.param]
+    if request.param == "fake":
+        return Harness(make=lambda: FakeBackend(DriverConfig(), arm=ARM), advance=_fake_advance)
+    service = request.getfixturevalue("sim_service")
+    return Harness(make=lambda: create_backend(DriverConfig(backend="sim"), service=service), advance=_sim_advance)
 
 
 @pytest.fixture
@@ -137,7 +168,8 @@ def test_context_manager(harness):
     assert b.state == "closed"
 
 
-def test_create_backend_by_name(harness):
+def test_create_backend_by_name(harness, request):
     name = harness.make().name
-    backend = create_backend(DriverConfig(backend=name), **({"arm": ARM} if name == "fake" else {}))
+    options = {"arm": ARM} if name == "fake" else {"service": request.getfixturevalue("sim_service")}
+    backend = create_backend(DriverConfig(backend=name), **options)
     assert backend.name == name and backend.state == "closed"
