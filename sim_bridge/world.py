@@ -245,6 +245,11 @@ class SimWorld:
         return -(-k * 1_000_000_000 // self.config.cameras.fps)
 
     def _render_frame_set(self) -> list[Frame]:
+        # mj_step leaves the poses of the state *before* its integration in data (xpos, geom_xpos, cameras):
+        # bring them to the present state, or every frame shows the ball 0.5 ms early (3 mm at 6 m/s).
+        # The next mj_step recomputes them anyway, so the physics is unchanged.
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         seq = self._next_frame
         self._next_frame += 1
         return [Frame(name, self.time_ns, seq, self.render(name)) for name in self.config.cameras.names]

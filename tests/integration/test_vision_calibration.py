@@ -181,7 +181,8 @@ def test_tt_calibrate_exports_the_simulated_cameras(tmp_path):
     assert calibrate_cli.main(["--export-sim", str(tmp_path), "--width", "320", "--height", "240"]) == 0
     for name in ("cam_left", "cam_right"):
         cal = read_calibration(tmp_path / f"{name}.yaml")
-        want = SimWorld(WorldConfig(render=False, cameras=CameraConfig(width=320, height=240)), seed=0).calibration(name)
+        world = SimWorld(WorldConfig(render=False, cameras=CameraConfig(width=320, height=240)), seed=0)
+        want = world.calibration(name)
         assert (cal.width, cal.height) == (320, 240)
         np.testing.assert_allclose(cal.K, want.K, atol=1e-9)
         np.testing.assert_allclose(cal.R_CW, want.R_CW, atol=1e-12)
