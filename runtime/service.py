@@ -141,6 +141,22 @@ class Service:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
+    def subscribe_payloads(self, key: str, handler: Callable[[str, bytes], None]) -> None:
+        """Like `subscribe`, but the handler gets the raw payload and decodes it itself: for large
+        messages (camera frames) whose consumer checks them further and should unpack them once."""
+        count_in = counter_name(key, "in")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self.count(count_in)
+            try:
+                handler(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception as exc:
+                self.count("handler_errors")
+                self.log.exception("handler failed", extra={"fields": {"key": str(sample.key_expr),
+                                                                       "error": repr(exc)}})
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
     # ---- counters and logs -----------------------------------------------------------------------------
     def is_alive(self, service: str, timeout_s: float = 1.0) -> bool:
         """Whether `service` holds its liveliness token tt/alive/<service>."""

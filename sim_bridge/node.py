@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import queue
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,6 +45,9 @@ from interfaces.messages import (
 from runtime.bus import add_bus_arguments, bus_from_arguments, config_from_table
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
 from runtime.service import Service
+
+if TYPE_CHECKING:
+    from sim_bridge.world import FrameSnapshot
 
 MODES = ("realtime", "lockstep")
 PARTICIPANTS = ("wam_driver", "planner")
@@ -135,7 +139,7 @@ class SimBridge:
 
         self.config = config
         self.service = service
-        self.world = SimWorld(WorldConfig(render=config.render, magnus=config.magnus,
+        self.world = SimWorld(WorldConfig(render=config.render, defer_rendering=True, magnus=config.magnus,
                                           cameras=CameraConfig(width=config.camera_width,
                                                                height=config.camera_height)), seed=config.seed)
         self._replay = load_serve_file(config.serves_file) if config.serves_file else None
@@ -153,6 +157,10 @@ class SimBridge:
         s.subscribe(keys.PLANNER_STATUS, self.inbox.on_planner_status)
         s.subscribe(keys.SIM_SERVE, self.inbox.on_serve)
         self._frames_waiting: deque[tuple[int, int]] = deque()  # (frame seq, capture time) not yet answered
+        # Frames are rendered in their own thread (MuJoCo releases the GIL while rendering), so a 5-10 ms
+        # render never stalls the 2 ms control loop; snapshots keep the picture at its capture time.
+        self._snapshots: queue.Queue[FrameSnapshot | None] = queue.Queue()
+        self._render_thread = threading.Thread(target=self._render_loop, name="render", daemon=True)
         self._trajectory_seq: int | None = None
         self._auto_served = 0
         self._next_auto_serve_ns = int(config.first_serve_s * 1e9)
@@ -166,6 +174,8 @@ class SimBridge:
         cfg = self.config
         lockstep = cfg.mode == "lockstep"
         end_ns = int(cfg.duration_s * 1e9) if cfg.duration_s > 0 else None
+        if cfg.render:
+            self._render_thread.start()
         self.service.ready(mode=cfg.mode, seed=cfg.seed, cameras=",".join(self.world.config.cameras.names))
         if lockstep:
             self._wait_for_participants()
@@ -198,6 +208,9 @@ class SimBridge:
                 else:
                     self.realtime_lag_ns = -ahead_ns
                     self.service.count("realtime_ticks_late")
+        if self._render_thread.is_alive():
+            self._snapshots.put(None)
+            self._render_thread.join(5.0)
         self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
 
     def _latest_torque(self, t_k: int) -> np.ndarray | None:
@@ -236,14 +249,29 @@ class SimBridge:
             target = f"({aim.bounce_target_W[0]:+.2f}, {aim.bounce_target_W[1]:+.2f})" if aim else "replay"
             self.service.info("serve", ball_id=ball_id, target=target)
 
+    def _render_loop(self) -> None:
+        from sim_bridge.world import CameraRenderer
+
+        renderer = CameraRenderer(self.world.model, self.world.config.cameras)
+        try:
+            while (snapshot := self._snapshots.get()) is not None:
+                for frame in renderer.render(snapshot):
+                    h, w, _ = frame.image.shape
+                    self._pub_frame[frame.camera].put(CameraFrame(
+                        stamp_ns=frame.stamp_ns, camera=frame.camera, seq=frame.seq, width=w, height=h,
+                        encoding="rgb8", data=frame.image.tobytes()))
+                if self.config.mode != "lockstep" and self._snapshots.qsize() > 2:
+                    self.service.count("realtime_frames_behind")
+        except Exception as exc:  # a dead render thread must be loud, not a silent stop of the frames
+            self.service.log.exception("render thread failed", extra={"fields": {"error": repr(exc)}})
+            self.service.count("render_errors")
+        finally:
+            renderer.close()
+
     def _publish_step(self, result: Any) -> None:
-        for frame in result.frames:
-            h, w, _ = frame.image.shape
-            self._pub_frame[frame.camera].put(CameraFrame(
-                stamp_ns=frame.stamp_ns, camera=frame.camera, seq=frame.seq, width=w, height=h, encoding="rgb8",
-                data=frame.image.tobytes()))
-        if result.frames:
-            self._frames_waiting.append((result.frames[0].seq, result.frames[0].stamp_ns))
+        for snapshot in result.snapshots:
+            self._snapshots.put(snapshot)
+            self._frames_waiting.append((snapshot.seq, snapshot.stamp_ns))
         for o in result.outcomes:
             self._pub_outcome.put(Outcome(stamp_ns=o.stamp_ns, ball_id=o.ball_id, outcome=o.outcome,
                                           p_WL=o.landing_point_W, contact_time_ns=o.racket_contact_ns,

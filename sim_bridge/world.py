@@ -45,6 +45,9 @@ class WorldConfig:
     control_period_ns: int = 2_000_000  #: one `step` [ns]; a whole number of physics steps
     magnus: bool = False  #: Magnus lift from spin on the ball
     render: bool = True  #: render the vision cameras at `cameras.fps`
+    #: Return a FrameSnapshot per frame set instead of rendering inside `step`, for a caller that renders
+    #: in another thread (MuJoCo releases the GIL while it renders) so the control loop never stalls.
+    defer_rendering: bool = False
     cameras: CameraConfig = field(default_factory=CameraConfig)
     launcher: LauncherConfig = field(default_factory=LauncherConfig)
     q_initial: tuple[float, ...] = Q_COMFORT  #: arm posture at reset [rad]
@@ -91,9 +94,42 @@ class CameraCalibration:
 
 
 @dataclass(frozen=True)
+class FrameSnapshot:
+    """What a frame set shows: the generalised positions at its capture time, to render later."""
+
+    seq: int  #: frame number, the same for all cameras of one frame set
+    stamp_ns: int  #: capture time
+    qpos: np.ndarray
+
+
+@dataclass(frozen=True)
 class StepResult:
     outcomes: list[Outcome]
-    frames: list[Frame]
+    frames: list[Frame]  #: rendered frame sets (WorldConfig.render without defer_rendering)
+    snapshots: list[FrameSnapshot] = field(default_factory=list)  #: frame sets to render (defer_rendering)
+
+
+class CameraRenderer:
+    """Renders the vision cameras of a snapshot with its own MjData, so it can run in its own thread."""
+
+    def __init__(self, model: mujoco.MjModel, cameras: CameraConfig) -> None:
+        self.model = model
+        self.cameras = cameras
+        self.data = mujoco.MjData(model)
+        self._renderer = mujoco.Renderer(model, cameras.height, cameras.width)
+
+    def render(self, snapshot: FrameSnapshot) -> list[Frame]:
+        self.data.qpos[:] = snapshot.qpos
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        frames = []
+        for name in self.cameras.names:
+            self._renderer.update_scene(self.data, camera=name)
+            frames.append(Frame(name, snapshot.stamp_ns, snapshot.seq, self._renderer.render()))
+        return frames
+
+    def close(self) -> None:
+        self._renderer.close()
 
 
 class SimWorld:
@@ -123,7 +159,8 @@ class SimWorld:
         for name in config.cameras.names:
             if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
                 raise ValueError(f"scene has no camera named {name!r}")
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer: mujoco.Renderer | None = None  # on-demand views of the current state
+        self._cameras: CameraRenderer | None = None  # the vision cameras' frame sets
         self.reset()
 
     # ---- state ---------------------------------------------------------------------------------------
@@ -204,6 +241,7 @@ class SimWorld:
         self.data.ctrl[:] = self._tau_applied
         outcomes, self._pending_outcomes = self._pending_outcomes, []
         frames: list[Frame] = []
+        snapshots: list[FrameSnapshot] = []
         for _ in range(self._substeps):
             if braked:
                 self.data.qpos[self._arm_qpos] = q_braked
@@ -220,8 +258,13 @@ class SimWorld:
                 self._collect_at_ns = None
                 self._park_ball()
             if self.config.render and self.time_ns >= self._frame_time_ns(self._next_frame):
-                frames.extend(self._render_frame_set())
-        return StepResult(outcomes, frames)
+                snapshot = FrameSnapshot(self._next_frame, self.time_ns, self.data.qpos.copy())
+                self._next_frame += 1
+                if self.config.defer_rendering:
+                    snapshots.append(snapshot)
+                else:
+                    frames.extend(self._camera_renderer().render(snapshot))
+        return StepResult(outcomes, frames, snapshots)
 
     def _ball_pv(self) -> tuple[np.ndarray, np.ndarray]:
         d = self.data
@@ -244,15 +287,10 @@ class SimWorld:
         """Nominal capture time of frame k: k / fps seconds, rounded up to whole nanoseconds."""
         return -(-k * 1_000_000_000 // self.config.cameras.fps)
 
-    def _render_frame_set(self) -> list[Frame]:
-        # mj_step leaves the poses of the state *before* its integration in data (xpos, geom_xpos, cameras):
-        # bring them to the present state, or every frame shows the ball 0.5 ms early (3 mm at 6 m/s).
-        # The next mj_step recomputes them anyway, so the physics is unchanged.
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
-        seq = self._next_frame
-        self._next_frame += 1
-        return [Frame(name, self.time_ns, seq, self.render(name)) for name in self.config.cameras.names]
+    def _camera_renderer(self) -> CameraRenderer:
+        if self._cameras is None:
+            self._cameras = CameraRenderer(self.model, self.config.cameras)
+        return self._cameras
 
     def render(self, camera: str, width: int | None = None, height: int | None = None) -> np.ndarray:
         """RGB image (height, width, 3) of the current state seen by `camera`."""
@@ -263,6 +301,9 @@ class SimWorld:
             if r is not None:
                 r.close()
             r = self._renderer = mujoco.Renderer(self.model, height, width)
+        # the poses in data are those before the last integration step: bring them to the present state
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         r.update_scene(self.data, camera=camera)
         return r.render()
 
@@ -283,3 +324,6 @@ class SimWorld:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._cameras is not None:
+            self._cameras.close()
+            self._cameras = None

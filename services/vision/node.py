@@ -1,0 +1,180 @@
+"""The vision process: camera frames in, one BallObservation per frame set out.
+
+Sources: `sim` (CameraFrames and calibrations from sim_bridge over Zenoh) or `capture` (real cameras or
+video files through OpenCV VideoCapture, with calibration files in OpenCV's YAML format; docs in
+services/vision/README.md). Every frame set gets exactly one answer, `p_WB` nil when the ball was not
+seen, so that the planner, and lockstep, can count on it; a set a camera never completes is answered from
+the cameras it has after `frame_set_timeout_ms`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from interfaces import keys
+from interfaces.messages import CameraCalibration
+from runtime.bus import add_bus_arguments, bus_from_arguments, config_from_table
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.service import Service
+from services.vision.calibration import read_calibrations
+from services.vision.core import FrameSetAssembler, VisionConfig, VisionCore, configure_opencv
+from services.vision.sources import VideoSource
+
+SOURCES = ("sim", "capture")
+
+
+@dataclass(frozen=True)
+class VisionNodeConfig:
+    source: str = "sim"  #: sim (frames from sim_bridge) or capture (OpenCV VideoCapture)
+    cameras: tuple[str, ...] = ("cam_left", "cam_right")  #: the cameras that make a frame set
+    max_residual_px: float = 2.0  #: reprojection gate [px]
+    frame_set_timeout_ms: float = 50.0  #: answer an incomplete frame set after this much wall time
+    calibration_timeout_s: float = 30.0  #: sim: wait this long for the calibrations
+    capture_devices: dict[str, str] = field(default_factory=dict)  #: capture: camera -> device index, file, URL
+    calibration_dir: str = ""  #: capture: folder of <camera>.yaml calibration files
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise ValueError(f"vision.source: {self.source!r} is not one of {SOURCES}")
+        if len(self.cameras) < 2:
+            raise ValueError("vision.cameras: at least two cameras are needed to triangulate")
+        if self.source == "capture":
+            missing = [c for c in self.cameras if c not in self.capture_devices]
+            if missing:
+                raise ValueError(f"vision.capture_devices: no device for {missing}")
+            if not self.calibration_dir or not Path(self.calibration_dir).is_dir():
+                raise ValueError(f"vision.calibration_dir: {self.calibration_dir!r} is not a folder")
+
+    @classmethod
+    def from_toml(cls, table: dict[str, Any]) -> VisionNodeConfig:
+        table = dict(table)
+        devices = table.pop("capture_devices", {})
+        config = config_from_table(cls, table, "vision")
+        if not isinstance(devices, dict):
+            raise ValueError("vision.capture_devices must be a table of camera = device")
+        return VisionNodeConfig(**{**config.__dict__, "capture_devices": {k: str(v) for k, v in devices.items()}})
+
+
+class VisionNode:
+    def __init__(self, config: VisionNodeConfig, service: Service, lockstep: bool) -> None:
+        self.config = config
+        self.service = service
+        self._payloads: queue.Queue[bytes] = queue.Queue()
+        self._calibrations: dict[str, CameraCalibration] = {}
+        self._cal_lock = threading.Lock()
+        self._pub = service.publisher(keys.VISION_BALL, block=lockstep)
+        configure_opencv(1)
+
+    # ---- sim source --------------------------------------------------------------------------------------
+    def _on_calibration(self, _key: str, msg: CameraCalibration) -> None:
+        with self._cal_lock:
+            self._calibrations.setdefault(msg.camera, msg)
+
+    def _wait_for_calibrations(self) -> dict[str, CameraCalibration]:
+        deadline = time.monotonic() + self.config.calibration_timeout_s
+        while not self.service.stopping.is_set():
+            with self._cal_lock:
+                if all(c in self._calibrations for c in self.config.cameras):
+                    return {c: self._calibrations[c] for c in self.config.cameras}
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no calibration for {self.config.cameras} on {keys.SIM_CAMERA_CALIBRATION} "
+                                   f"within {self.config.calibration_timeout_s} s: is sim_bridge running?")
+            time.sleep(0.05)
+        return {}
+
+    def run_sim(self) -> None:
+        s = self.service
+        s.subscribe(keys.SIM_CAMERA_CALIBRATION, self._on_calibration)
+        calibrations = self._wait_for_calibrations()
+        if not calibrations:
+            return
+        core = VisionCore(calibrations, VisionConfig(max_residual_px=self.config.max_residual_px))
+        assembler = FrameSetAssembler(self.config.cameras)
+        # Frames are decoded by the core (it checks them against the calibrations), not by the generic
+        # subscriber, so that an image is unpacked once.
+        s.subscribe_payloads(keys.SIM_CAMERA_FRAME, lambda _key, payload: self._payloads.put(payload))
+        s.ready(source="sim", cameras=",".join(self.config.cameras))
+        timeout_s = self.config.frame_set_timeout_ms / 1e3
+        while not s.stopping.is_set():
+            try:
+                payload = self._payloads.get(timeout=timeout_s)
+            except queue.Empty:
+                self._answer(core, assembler.flush())  # a camera stopped: answer what there is
+                continue
+            frame = core.decode_frame(payload)
+            if frame is None:
+                s.count("frames_refused")
+                s.warning("dropped a frame", reason=core.last_refusal)
+                continue
+            self._answer(core, assembler.add(frame))
+        self._answer(core, assembler.flush())
+
+    def _answer(self, core: VisionCore, frame_sets: list) -> None:
+        for seq, frame_set in frame_sets:
+            obs = core.process(frame_set)
+            if obs is None:
+                continue
+            self._pub.put(obs.to_message(seq))
+            self.service.count("seen" if obs.seen else "not_seen")
+
+    # ---- capture source ----------------------------------------------------------------------------------
+    def run_capture(self) -> None:
+        """Real cameras: read one frame from each camera in turn, a frame set per round."""
+        cfg, s = self.config, self.service
+        calibrations = read_calibrations(cfg.calibration_dir)
+        missing = [c for c in cfg.cameras if c not in calibrations]
+        if missing:
+            raise RuntimeError(f"{cfg.calibration_dir}: no calibration for cameras {missing}")
+        core = VisionCore({c: calibrations[c] for c in cfg.cameras},
+                          VisionConfig(max_residual_px=cfg.max_residual_px))
+        sources = {c: VideoSource(cfg.capture_devices[c], camera=c) for c in cfg.cameras}
+        s.ready(source="capture", cameras=",".join(cfg.cameras))
+        seq = 0
+        try:
+            while not s.stopping.is_set():
+                frame_set = {}
+                for camera, source in sources.items():
+                    got = source.read()
+                    if got is not None:
+                        frame_set[camera] = got
+                if not frame_set:
+                    s.info("all sources ended")
+                    break
+                self._answer(core, [(seq, frame_set)])
+                seq += 1
+        finally:
+            for source in sources.values():
+                source.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.vision", description=__doc__)
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        doc = load_deployment(args.config)
+        bus = bus_from_arguments(bus_config(doc), args)
+        config = build(doc, "vision", VisionNodeConfig.from_toml)
+        lockstep = doc.get("sim_bridge", {}).get("mode", "realtime") == "lockstep"
+    except ConfigError as exc:
+        print(f"vision: {exc}", file=sys.stderr)
+        return 2
+    service = Service("vision", bus)
+    service.install_signal_handlers()
+    try:
+        node = VisionNode(config, service, lockstep)
+        node.run_sim() if config.source == "sim" else node.run_capture()
+    except RuntimeError as exc:
+        service.log.error(str(exc))
+        return 1
+    finally:
+        service.close()
+    return 0
