@@ -4,8 +4,8 @@ Loop: wait for the arm's next state (the backend is clocked by the arm), take in
 arrived, tick the core, write its torque, publish WamState every tick and WamStatus at 10 Hz and on every
 change. If no state comes for `state_timeout_ns` of wall time (realtime), the core is ticked at the
 extrapolated time, its state watchdog trips, and no torque is sent; when states come back (a stall, not a
-dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. In lockstep a tick that names a
-trajectory the driver does not hold yet waits for it (docs/interfaces.md, "Lockstep").
+dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. In
+lockstep a tick that names a trajectory the driver does not hold yet waits for it (docs/interfaces.md).
 """
 
 from __future__ import annotations
