@@ -137,6 +137,8 @@ class JointTorque(Message):
     stamp_ns: int = stamp("stamp_ns of the ArmState this command answers")
     seq: int = spec("int", "seq of the ArmState this command answers")
     tau: np.ndarray = joints("joint torques to apply from this tick to the next", "N m")
+    brake: bool = spec("bool", "true: apply no torque this period and hold the joints with the brakes (the "
+                               "driver has nothing to command: idle or fault); tau is then ignored")
 
 
 @schema

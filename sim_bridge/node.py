@@ -101,7 +101,7 @@ class _Inbox:
 
     def __init__(self) -> None:
         self.cond = threading.Condition()
-        self.torques: dict[int, np.ndarray] = {}
+        self.torques: dict[int, np.ndarray | None] = {}  # tick seq -> torque, None for the brakes
         self.latest_torque: np.ndarray | None = None
         self.latest_torque_received = False
         self.answered_obs_seq = -1
@@ -109,9 +109,10 @@ class _Inbox:
         self.serves: deque[ServeCommand] = deque()
 
     def on_torque(self, _key: str, msg: JointTorque) -> None:
+        tau = None if msg.brake else np.asarray(msg.tau)
         with self.cond:
-            self.torques[msg.seq] = np.asarray(msg.tau)
-            self.latest_torque = np.asarray(msg.tau)
+            self.torques[msg.seq] = tau
+            self.latest_torque = tau
             self.latest_torque_received = True
             self.cond.notify_all()
 
@@ -135,6 +136,7 @@ class SimBridge:
     def __init__(self, config: SimBridgeConfig, service: Service) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         from sim_bridge.launcher import load_serve_file
+        from sim_bridge.serving import ServeSchedule
         from sim_bridge.world import CameraConfig, SimWorld, WorldConfig
 
         self.config = config
@@ -142,7 +144,8 @@ class SimBridge:
         self.world = SimWorld(WorldConfig(render=config.render, defer_rendering=True, magnus=config.magnus,
                                           cameras=CameraConfig(width=config.camera_width,
                                                                height=config.camera_height)), seed=config.seed)
-        self._replay = load_serve_file(config.serves_file) if config.serves_file else None
+        self.schedule = ServeSchedule(int(config.serve_period_s * 1e9), int(config.first_serve_s * 1e9), config.balls,
+                                      load_serve_file(config.serves_file) if config.serves_file else None)
         self.inbox = _Inbox()
         lockstep = config.mode == "lockstep"
         s = service
@@ -162,8 +165,6 @@ class SimBridge:
         self._snapshots: queue.Queue[FrameSnapshot | None] = queue.Queue()
         self._render_thread = threading.Thread(target=self._render_loop, name="render", daemon=True)
         self._trajectory_seq: int | None = None
-        self._auto_served = 0
-        self._next_auto_serve_ns = int(config.first_serve_s * 1e9)
         self._next_calibration_ns = 0
         self._last_torque_ns = 0
         self.ticks = 0
@@ -224,7 +225,7 @@ class SimBridge:
                 self.service.count("realtime_ticks_without_new_torque")  # the driver missed this tick
             tau = self.inbox.latest_torque
         if tau is None or t_k - self._last_torque_ns > BRAKE_AFTER_NS:
-            return None
+            return None  # brakes: none yet, the driver asked for them, or it went quiet
         return tau
 
     def _serve_due(self, t_k: int) -> None:
@@ -239,13 +240,9 @@ class SimBridge:
                                                                   tuple(cmd.w0_WB))
             self.world.serve(state, ball_id=cmd.ball_id)
             self.service.info("serve", ball_id=cmd.ball_id, mode=cmd.mode)
-        cfg = self.config
-        limit = cfg.balls or (len(self._replay) if self._replay else 0)
-        if cfg.serve_period_s > 0 and t_k >= self._next_auto_serve_ns and (not limit or self._auto_served < limit):
-            state = self._replay[self._auto_served % len(self._replay)] if self._replay else None
-            ball_id, aim = self.world.serve(state)
-            self._auto_served += 1
-            self._next_auto_serve_ns += int(cfg.serve_period_s * 1e9)
+        serve = self.schedule.due(t_k)
+        if serve is not None:
+            ball_id, aim = self.world.serve(serve.state)
             target = f"({aim.bounce_target_W[0]:+.2f}, {aim.bounce_target_W[1]:+.2f})" if aim else "replay"
             self.service.info("serve", ball_id=ball_id, target=target)
 
@@ -314,10 +311,11 @@ class SimBridge:
                 time.sleep(0.05)
             self.service.info("participant ready", service=who)
 
-    def _wait_for_torque(self, seq: int) -> np.ndarray:
+    def _wait_for_torque(self, seq: int) -> np.ndarray | None:
+        """The answer to tick seq: a torque, or None when the driver asks for the brakes."""
         self._wait(lambda: seq in self.inbox.torques, f"wam_driver for tick {seq}")
         with self.inbox.cond:
-            tau = self.inbox.torques.pop(seq, np.zeros(7))
+            tau = self.inbox.torques.pop(seq, None)
             for old in [s for s in self.inbox.torques if s < seq]:
                 del self.inbox.torques[old]
         return tau

@@ -320,7 +320,12 @@ class DriverCore:
                 self._counters["completed"] += 1
                 reason = f"holding: trajectory {entry.seq} ended at {entry.end_ns} ns"
                 if self._hold is None:
-                    self._start_hold(now_ns, reason)
+                    # Hold from where the plan ended (its desired state), not from the measured state: the
+                    # command stays continuous, and a planner that continues from its own last plan splices
+                    # onto exactly this hold (the one _reference_at predicts).
+                    q_end, qd_end, _ = evaluate(entry.traj, entry.end_ns)
+                    self._hold = self._make_hold(entry.end_ns, q_end, qd_end, reason)
+                    self._counters["holds"] += 1
                 else:  # it ended between two ticks without ever running: keep holding, smoothly
                     self._hold.reason = reason
         if self._hold is None:

@@ -93,7 +93,12 @@ class DriverNode:
                     if not verdict.accepted:
                         service.warning("trajectory refused", seq=msg.seq, reason=verdict.reason)
                 command = core.tick(now_ns)
-                sent = backend.write(command.tau) if command.tau is not None and fresh else None
+                sent = None
+                if fresh:
+                    if command.tau is not None:
+                        sent = backend.write(command.tau)
+                    else:
+                        backend.brake()  # answer the tick: nothing to command, the arm holds on its brakes
                 state_msg = command.wam_state(sent)
                 if state_msg is not None:
                     self._pub_state.put(state_msg)

@@ -23,7 +23,7 @@ SUBSCRIBED = (keys.SIM_WAM_TORQUE, keys.PLANNER_STATUS, keys.SIM_SERVE)
 
 def malformed_payloads(rng: np.random.Generator, n: int) -> list[bytes]:
     """Random bytes, wrong types, NaN, wrong lengths, oversized arrays, wrong type names."""
-    good = msgpack.unpackb(encode(JointTorque(stamp_ns=1, seq=1, tau=np.zeros(7))))
+    good = msgpack.unpackb(encode(JointTorque(stamp_ns=1, seq=1, tau=np.zeros(7), brake=False)))
     out = []
     for i in range(n):
         kind = i % 6
@@ -72,7 +72,7 @@ seed = 3
         def valid_torques() -> None:
             nonlocal n_valid
             while not stop.is_set():
-                torque_pub.put(encode(JointTorque(stamp_ns=0, seq=n_valid, tau=np.zeros(7))))
+                torque_pub.put(encode(JointTorque(stamp_ns=0, seq=n_valid, tau=np.zeros(7), brake=False)))
                 n_valid += 1
                 time.sleep(0.002)
 

@@ -42,7 +42,8 @@ wait_for = ["wam_driver"]
         with lock:
             got["states"].append((msg.seq, msg.stamp_ns))
         # the driver's answer: gravity is not compensated here, a plain damping torque is enough
-        pub.put(encode(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=-0.5 * np.asarray(msg.qd))))
+        pub.put(encode(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=-0.5 * np.asarray(msg.qd),
+                                       brake=False)))
 
     def on_frame(sample):
         msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())

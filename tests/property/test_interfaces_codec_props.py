@@ -147,7 +147,7 @@ STRATEGIES: dict[type[Message], st.SearchStrategy[Message]] = {
     CameraCalibration: calibrations(),
     ArmState: st.builds(ArmState, stamp_ns=ns, seq=ns, q=arr(7), qd=arr(7), tau_applied=arr(7),
                           trajectory_seq=st.none() | ns),
-    JointTorque: st.builds(JointTorque, stamp_ns=ns, seq=ns, tau=arr(7)),
+    JointTorque: st.builds(JointTorque, stamp_ns=ns, seq=ns, tau=arr(7), brake=st.booleans()),
     BallTruth: st.builds(BallTruth, stamp_ns=ns, ball_id=ns, p_WB=arr(3), v_WB=arr(3), w_WB=arr(3),
                          in_play=st.booleans()),
     Outcome: outcomes(),

@@ -205,23 +205,40 @@ def test_future_start_after_the_current_ends_is_joined_to_the_predicted_hold(cor
     assert any(c.state == "holding" and "trajectory 1 ended" in c.reason for c in cmds)
 
 
-def test_a_trajectory_joined_to_a_predicted_hold_is_checked_again_when_it_starts(core):
+def test_the_hold_after_a_plan_starts_where_the_plan_ended_so_the_next_plan_joins_it(core):
     holding_core(core)
     first = move(PERIOD, Q0, Q0 + 0.1, T=0.3, seq=1)
     assert core.on_trajectory(first, PERIOD).accepted
     end = first.segments[0].end_ns
     second = move(end + 50 * PERIOD, Q0 + 0.1, Q0, T=0.3, seq=2)
     assert core.on_trajectory(second, 2 * PERIOD).accepted
-    # The arm ends 5 mrad off the first trajectory's end: the real hold is there, the second would jump.
+    # The arm ends 5 mrad off the first trajectory's end; the hold is at the plan's end, not at the arm.
     track(core, first, 2 * PERIOD, end)
     off = np.full(7, 0.005)
-    for t in range(end + PERIOD, end + 51 * PERIOD, PERIOD):
+    for t in range(end + PERIOD, end + 50 * PERIOD, PERIOD):
         core.on_state(t, Q0 + 0.1 + off, ZERO)
         cmd = core.tick(t)
+        assert cmd.state == "holding"
+        np.testing.assert_allclose(cmd.q_desired, Q0 + 0.1, atol=1e-12)
+    core.on_state(end + 50 * PERIOD, Q0 + 0.1 + off, ZERO)
+    cmd = core.tick(end + 50 * PERIOD)
+    assert cmd.state == "active"
+    assert cmd.counters["refused_at_start"] == 0
+
+
+def test_a_trajectory_joined_to_a_predicted_hold_is_checked_again_when_it_starts(core):
+    # No plan and no hold yet: a trajectory is joined to the hold predicted at the measured state ...
+    core.on_state(0, Q0, ZERO)
+    later = move(50 * PERIOD, Q0, Q0 + 0.1, T=0.3, seq=1)
+    assert core.on_trajectory(later, 0).accepted
+    # ... but the arm moves 5 mrad before the hold really starts: the trajectory would jump, so it is refused.
+    off = np.full(7, 0.005)
+    for t in range(PERIOD, 51 * PERIOD, PERIOD):
+        core.on_state(t, Q0 + off, ZERO)
+        cmd = core.tick(t)
     assert cmd.state == "holding"
-    assert "refused trajectory 2: jump when it started" in cmd.reason
+    assert "refused trajectory 1: jump when it started" in cmd.reason
     assert cmd.counters["refused_at_start"] == 1
-    np.testing.assert_allclose(cmd.q_desired, Q0 + 0.1 + off)
 
 
 def test_hold_starts_within_one_period_after_the_trajectory_runs_out(core):

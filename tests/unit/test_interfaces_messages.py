@@ -49,7 +49,7 @@ def examples() -> dict[type[Message], Message]:
                           K=[[300, 0, 160], [0, 300, 120], [0, 0, 1]], dist=np.zeros(5), R_CW=np.eye(3),
                           t_CW=[0, 0, 3]),
         ArmState(stamp_ns=2_000_000, seq=1, q=Z7, qd=Z7, tau_applied=Z7, trajectory_seq=4),
-        JointTorque(stamp_ns=2_000_000, seq=1, tau=np.arange(7.0)),
+        JointTorque(stamp_ns=2_000_000, seq=1, tau=np.arange(7.0), brake=False),
         BallTruth(stamp_ns=5, ball_id=1, p_WB=[0.1, 1.2, 0.3], v_WB=[0, -5, 1], w_WB=[0, 0, 0], in_play=True),
         Outcome(stamp_ns=9, ball_id=1, outcome="returned", p_WL=[0.2, 0.9, 0.02], contact_time_ns=7,
                 detail=""),
@@ -243,9 +243,9 @@ def test_construction_validates() -> None:
     with pytest.raises(FieldError, match=r"^q: expected shape \(7,\), got \(6,\)"):
         ArmState(stamp_ns=0, seq=0, q=np.zeros(6), qd=Z7, tau_applied=Z7, trajectory_seq=None)
     with pytest.raises(FieldError, match=r"^tau\[2\]: not finite"):
-        JointTorque(stamp_ns=0, seq=0, tau=[0, 0, math.nan, 0, 0, 0, 0])
+        JointTorque(stamp_ns=0, seq=0, tau=[0, 0, math.nan, 0, 0, 0, 0], brake=False)
     with pytest.raises(FieldError, match="^seq: expected an integer"):
-        JointTorque(stamp_ns=0, seq=1.5, tau=Z7)
+        JointTorque(stamp_ns=0, seq=1.5, tau=Z7, brake=False)
     with pytest.raises(FieldError, match="^data: 3 bytes"):
         CameraFrame(stamp_ns=0, camera="c", seq=0, width=1, height=1, encoding="mono8", data=b"abc")
 

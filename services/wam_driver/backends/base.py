@@ -122,6 +122,16 @@ class Backend(abc.ABC):
             raise ValueError(f"{self.name}: write() needs {N_JOINTS} finite torques [N m], got {tau!r}")
         return np.array(self._write(tau.copy()), dtype=float)
 
+    def brake(self) -> None:
+        """Command nothing this period: the arm holds on its brakes (a tick the driver has no torque for,
+        in idle or fault). The real WAM's safety module idles and brakes an arm that gets no commands, so
+        the default sends nothing; the simulated arm is told explicitly, since lockstep waits for an answer."""
+        self._require("brake", "active")
+        self._brake()
+
+    def _brake(self) -> None:  # noqa: B027 -- optional hook
+        """Engage the brakes for this period."""
+
     def _require(self, method: str, *states: str) -> None:
         if self._state in states:
             return

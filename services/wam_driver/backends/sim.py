@@ -88,8 +88,13 @@ class SimBackend(Backend):
         self._read_seq = msg.seq
         return msg.stamp_ns, np.asarray(msg.q), np.asarray(msg.qd)
 
+    def _brake(self) -> None:
+        msg = self._current
+        if msg is not None:
+            self._publisher.put(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=np.zeros(7), brake=True))
+
     def _write(self, tau: np.ndarray) -> np.ndarray:
         msg = self._current
         assert msg is not None
-        self._publisher.put(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=tau))
+        self._publisher.put(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=tau, brake=False))
         return tau

@@ -1,0 +1,205 @@
+"""The whole stack in one process, in the same step order as the lockstep run over Zenoh.
+
+SimWorld, the vision core (or ground truth with noise), the planner core and the driver core, fed exactly
+as the lockstep protocol feeds the processes (docs/interfaces.md, "Lockstep"):
+
+- tick k at t_k: first every frame set captured at t_f with t_f + L <= t_k goes through vision (or truth
+  plus noise) and the planner, which is given the driver's state of the last tick at or before t_f;
+  the trajectories it sends reach the driver; then the driver computes tick k from the arm's state at
+  t_k, and the world steps one control period with that torque (or its brakes).
+
+No Zenoh, no threads, no wall clock: for fast sweeps, tests and the check that the multi-process lockstep
+run gives the same outcome for every ball of the same seed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from interfaces.messages import JointTrajectory
+from runtime.deployment import build, load_deployment
+from services.arm_model import load_arm_model
+from services.planner.core import PlannerCore, StatusReport
+from services.planner.node import split_config
+from services.vision.core import VisionConfig, VisionCore
+from services.vision.node import VisionNodeConfig
+from services.wam_driver.config import DriverConfig
+from services.wam_driver.core import DriverCore
+from sim_bridge.launcher import load_serve_file
+from sim_bridge.node import SimBridgeConfig
+from sim_bridge.referee import Outcome
+from sim_bridge.serving import ServeSchedule
+from sim_bridge.world import CameraConfig, CameraRenderer, SimWorld, WorldConfig
+
+BALL_SOURCES = ("truth", "vision")
+#: Truth source: the ball counts as seen where the cameras see it (the parked ball does not).
+SEEN_REGION_Y = (-3.5, 2.5)
+
+
+@dataclass
+class BallRecord:
+    """What happened to one ball, for results.json."""
+
+    ball_id: int
+    serve_W: dict[str, list[float]]  #: initial state
+    aim_bounce_W: list[float] | None  #: launcher target
+    outcome: str = ""
+    detail: str = ""
+    landing_W: list[float] | None = None
+    racket_contact_ns: int | None = None
+    goal_bounce_W: list[float] | None = None  #: the planner's target on the opponent's court
+    goal_net_z: float | None = None
+    predictions: list[tuple[int, list[float], int]] = field(default_factory=list)  #: (t_obs, p_WH, t_hit)
+    truth: list[tuple[int, list[float]]] = field(default_factory=list)  #: (t, p_WB) ball ground truth
+
+
+@dataclass
+class RunStats:
+    ticks: int = 0
+    frame_sets: int = 0
+    wall_s: float = 0.0
+    planner_ms: list[float] = field(default_factory=list)
+    vision_ms: list[float] = field(default_factory=list)
+    driver_us: list[float] = field(default_factory=list)
+
+
+class InProcessStack:
+    def __init__(self, config_path: Any, *, ball_source: str = "vision", seed: int | None = None,
+                 noise_std_m: float = 0.002, serves_file: str | None = None, balls: int = 0) -> None:
+        if ball_source not in BALL_SOURCES:
+            raise ValueError(f"ball_source must be one of {BALL_SOURCES}, got {ball_source!r}")
+        doc = load_deployment(config_path)
+        sim_table = dict(doc.get("sim_bridge", {}))
+        if seed is not None:
+            sim_table["seed"] = seed
+        if serves_file:
+            sim_table["serves_file"] = str(serves_file)
+        if balls:
+            sim_table["balls"] = balls
+        self.sim = build({"sim_bridge": sim_table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
+        self.ball_source = ball_source
+        self.world = SimWorld(WorldConfig(render=True, defer_rendering=True, magnus=self.sim.magnus,
+                                          cameras=CameraConfig(width=self.sim.camera_width,
+                                                               height=self.sim.camera_height)), seed=self.sim.seed)
+        self.schedule = ServeSchedule(int(self.sim.serve_period_s * 1e9), int(self.sim.first_serve_s * 1e9),
+                                      self.sim.balls, load_serve_file(self.sim.serves_file)
+                                      if self.sim.serves_file else None)
+        self.latency_ns = int(self.sim.decision_latency_ms * 1e6)
+        driver_config = build(doc, "wam_driver", DriverConfig.from_toml)
+        node_config, planner_config = build(doc, "planner", split_config)
+        if planner_config.latency_ns <= self.latency_ns:
+            raise ValueError(f"planner.latency_ns {planner_config.latency_ns} must exceed sim_bridge's decision "
+                             f"latency {self.latency_ns} ns")
+        arm = load_arm_model(node_config.model_path)
+        self.driver = DriverCore(driver_config, arm)
+        self.planner = PlannerCore(planner_config, arm, np.random.default_rng(node_config.seed))
+        self.vision: VisionCore | None = None
+        self.renderer: CameraRenderer | None = None
+        if ball_source == "vision":
+            vision_config = build(doc, "vision", VisionNodeConfig.from_toml)
+            cals = {c: self.world.calibration(c) for c in vision_config.cameras}
+            self.vision = VisionCore(cals, VisionConfig(max_residual_px=vision_config.max_residual_px))
+            self.renderer = CameraRenderer(self.world.model, self.world.config.cameras)
+        self._noise = np.random.default_rng([self.sim.seed, 2009])
+        self._pending: deque[Any] = deque()  # frame snapshots waiting for t_f + L
+        self._desired: deque[tuple[int, np.ndarray]] = deque(maxlen=2000)  # (t_k, driver's q_desired)
+        self._ball_qpos = self.world._ball_qpos
+        self.records: dict[int, BallRecord] = {}
+        self.stats = RunStats()
+
+    # ---- one tick ----------------------------------------------------------------------------------------
+    def tick(self) -> list[Outcome]:
+        w = self.world
+        t_k = w.time_ns
+        serve = self.schedule.due(t_k)
+        if serve is not None:
+            ball_id, aim = w.serve(serve.state)
+            b = w.ball_truth()
+            self.records[ball_id] = BallRecord(ball_id, {"p_WB": b.p_WB.tolist(), "v_WB": b.v_WB.tolist(),
+                                                         "w_WB": b.w_WB.tolist()},
+                                               list(aim.bounce_target_W) if aim else None)
+        trajectories: list[JointTrajectory] = []
+        while self._pending and self._pending[0].stamp_ns + self.latency_ns <= t_k:
+            trajectories += self._observe(self._pending.popleft())
+        for traj in trajectories:
+            self.driver.on_trajectory(traj, t_k)
+        arm = w.arm_state()
+        started = time.perf_counter()
+        self.driver.on_state(t_k, arm.q, arm.qd)
+        command = self.driver.tick(t_k)
+        self.stats.driver_us.append(1e6 * (time.perf_counter() - started))
+        if command.q_desired is not None:
+            self._desired.append((t_k, np.asarray(command.q_desired)))
+        result = w.step(command.tau)
+        self.stats.ticks += 1
+        self._pending.extend(result.snapshots)
+        ball = w.ball_truth()
+        if ball.in_play and ball.ball_id in self.records:
+            self.records[ball.ball_id].truth.append((ball.stamp_ns, ball.p_WB.tolist()))
+        for o in result.outcomes:
+            rec = self.records.get(o.ball_id)
+            if rec is not None:
+                rec.outcome, rec.detail = o.outcome, o.detail
+                rec.landing_W = list(o.landing_point_W) if o.landing_point_W else None
+                rec.racket_contact_ns = o.racket_contact_ns
+        return result.outcomes
+
+    def _observe(self, snapshot: Any) -> list[JointTrajectory]:
+        t_f = snapshot.stamp_ns
+        self.stats.frame_sets += 1
+        if self.vision is not None:
+            frames = self.renderer.render(snapshot)
+            started = time.perf_counter()
+            obs = self.vision.process({f.camera: (f.stamp_ns, f.image) for f in frames})
+            self.stats.vision_ms.append(1e3 * (time.perf_counter() - started))
+            p = None if obs is None else obs.p_WB
+        else:
+            p_true = snapshot.qpos[self._ball_qpos:self._ball_qpos + 3]
+            seen = SEEN_REGION_Y[0] < p_true[1] < SEEN_REGION_Y[1]
+            p = p_true + self._noise.normal(0.0, 0.002, 3) if seen else None
+        desired = [q for t, q in self._desired if t <= t_f]
+        if desired:
+            tick = t_f - t_f % 2_000_000
+            q = next(q for t, q in reversed(self._desired) if t <= tick)
+            self.planner.on_arm_state(tick, q, np.zeros(7))
+        started = time.perf_counter()
+        outputs = self.planner.on_observation(t_f, p)
+        self.stats.planner_ms.append(1e3 * (time.perf_counter() - started))
+        trajectories = [o for o in outputs if isinstance(o, JointTrajectory)]
+        for o in outputs:
+            if isinstance(o, StatusReport):
+                self._note_status(o)
+        return trajectories
+
+    def _note_status(self, status: StatusReport) -> None:
+        ball = self.world.ball_truth()
+        rec = self.records.get(ball.ball_id)
+        if rec is None or not ball.in_play:
+            return
+        if status.p_WH is not None and status.hit_time_ns is not None:
+            rec.predictions.append((status.stamp_ns, np.asarray(status.p_WH).tolist(), status.hit_time_ns))
+        if status.goal_bounce_xy_W is not None and rec.racket_contact_ns is None:
+            rec.goal_bounce_W = np.asarray(status.goal_bounce_xy_W).tolist()
+            rec.goal_net_z = status.goal_net_z_W
+
+    # ---- a run -------------------------------------------------------------------------------------------
+    def run(self, balls: int, on_outcome: Callable[[Outcome], None] | None = None,
+            max_sim_s: float | None = None) -> list[BallRecord]:
+        """Serve until `balls` have an outcome (bad serves do not count); returns their records."""
+        started = time.perf_counter()
+        limit_ns = None if max_sim_s is None else int(max_sim_s * 1e9)
+        decided = 0
+        while decided < balls and (limit_ns is None or self.world.time_ns < limit_ns):
+            for outcome in self.tick():
+                if outcome.outcome != "bad_serve":
+                    decided += 1
+                if on_outcome is not None:
+                    on_outcome(outcome)
+        self.stats.wall_s = time.perf_counter() - started
+        return [r for r in self.records.values() if r.outcome]
