@@ -9,6 +9,7 @@ import sys
 #: command -> (module with a main(argv), one-line help)
 COMMANDS = {
     "up": ("runtime.up", "start the stack (router + services) on loopback, stream logs, Ctrl-C stops it"),
+    "bench": ("runtime.bench", "serve N balls to the stack and measure it (report.md, results.json, plots)"),
     "router": ("runtime.router", "run the bus's Zenoh router (with credentials and access control if set)"),
     "topics": ("runtime.topics", "list every key, its message, publisher, subscribers, rate (--json, --fields)"),
     "calibrate": ("services.vision.calibrate_cli", "calibrate a real camera from checkerboard images "

@@ -71,7 +71,8 @@ class RunStats:
 
 class InProcessStack:
     def __init__(self, config_path: Any, *, ball_source: str = "vision", seed: int | None = None,
-                 noise_std_m: float = 0.002, serves_file: str | None = None, balls: int = 0) -> None:
+                 noise_std_m: float = 0.002, serves_file: str | None = None, balls: int = 0,
+                 record_stroke: bool = False) -> None:
         if ball_source not in BALL_SOURCES:
             raise ValueError(f"ball_source must be one of {BALL_SOURCES}, got {ball_source!r}")
         doc = load_deployment(config_path)
@@ -112,6 +113,10 @@ class InProcessStack:
         self._ball_qpos = self.world._ball_qpos
         self.records: dict[int, BallRecord] = {}
         self.stats = RunStats()
+        self.noise_std_m = noise_std_m
+        self._record_stroke = record_stroke
+        self.stroke: list[tuple[int, list[float]]] = []  # (t, q) measured, for the Fig. 2 plot
+        self.stages: list[tuple[int, str]] = []  # (t_obs, stage)
 
     # ---- one tick ----------------------------------------------------------------------------------------
     def tick(self) -> list[Outcome]:
@@ -130,6 +135,8 @@ class InProcessStack:
         for traj in trajectories:
             self.driver.on_trajectory(traj, t_k)
         arm = w.arm_state()
+        if self._record_stroke:
+            self.stroke.append((t_k, arm.q.tolist()))
         started = time.perf_counter()
         self.driver.on_state(t_k, arm.q, arm.qd)
         command = self.driver.tick(t_k)
@@ -162,7 +169,7 @@ class InProcessStack:
         else:
             p_true = snapshot.qpos[self._ball_qpos:self._ball_qpos + 3]
             seen = SEEN_REGION_Y[0] < p_true[1] < SEEN_REGION_Y[1]
-            p = p_true + self._noise.normal(0.0, 0.002, 3) if seen else None
+            p = p_true + self._noise.normal(0.0, self.noise_std_m, 3) if seen else None
         desired = [q for t, q in self._desired if t <= t_f]
         if desired:
             tick = t_f - t_f % 2_000_000
@@ -175,6 +182,8 @@ class InProcessStack:
         for o in outputs:
             if isinstance(o, StatusReport):
                 self._note_status(o)
+                if self._record_stroke:
+                    self.stages.append((o.stamp_ns, o.stage))
         return trajectories
 
     def _note_status(self, status: StatusReport) -> None:

@@ -54,15 +54,17 @@ def available(module: str) -> bool:
 
 
 class Stack:
-    def __init__(self, config_path: Path, extra_args: dict[str, list[str]]) -> None:
+    def __init__(self, config_path: Path, extra_args: dict[str, list[str]], log_file: Path | None = None) -> None:
+        """`log_file`: write the processes' logs there instead of to the terminal."""
         self.config_path = config_path
         self.extra_args = extra_args
         self.procs: dict[str, subprocess.Popen] = {}
         self._print_lock = threading.Lock()
+        self._log = open(log_file, "w") if log_file is not None else None  # noqa: SIM115 (closed in stop_all)
 
     def say(self, name: str, line: str) -> None:
         with self._print_lock:
-            print(f"[{name:10s}] {line}", flush=True)
+            print(f"[{name:10s}] {line}", flush=True, file=self._log or sys.stdout)
 
     def start(self, name: str, module: str) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -99,6 +101,9 @@ class Stack:
                 self.say("tt up", f"{name} did not stop within {timeout_s} s: killing pid {proc.pid}")
                 proc.kill()
                 proc.wait()
+        if self._log is not None:
+            self._log.close()
+            self._log = None
 
 
 def main(argv: list[str] | None = None) -> int:

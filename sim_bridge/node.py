@@ -72,6 +72,7 @@ class SimBridgeConfig:
     wait_for: tuple[str, ...] = ("wam_driver",)  #: lockstep: whose answers each tick waits for
     decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
     answer_timeout_s: float = 10.0  #: lockstep: wall time to wait for an answer before giving up
+    startup_timeout_s: float = 120.0  #: lockstep: wall time for the participants to join the bus
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -179,7 +180,7 @@ class SimBridge:
             self._render_thread.start()
         self.service.ready(mode=cfg.mode, seed=cfg.seed, cameras=",".join(self.world.config.cameras.names))
         if lockstep:
-            self._wait_for_participants()
+            self._wait_for_participants()  # publishes the calibrations: vision waits for them to start
         wall_start = time.monotonic_ns()
         while not self.service.stopping.is_set():
             t_k = self.world.time_ns
@@ -299,15 +300,19 @@ class SimBridge:
     def _wait_for_participants(self) -> None:
         """Lockstep starts only when every participant is alive and listening: a lost first tick would
         stall the run."""
-        deadline = time.monotonic() + self.config.answer_timeout_s
+        deadline = time.monotonic() + self.config.startup_timeout_s
         listening = {"wam_driver": self._pub_state, "planner": next(iter(self._pub_frame.values()))}
+        next_calibration = time.monotonic() + 1.0
         for who in self.config.wait_for:
             while not (self.service.is_alive(who, 0.5) and listening[who].has_subscribers()):
+                if time.monotonic() > next_calibration:  # republish: late subscribers need them
+                    self._publish_calibrations(0)
+                    next_calibration = time.monotonic() + 1.0
                 if self.service.stopping.is_set():
                     return
                 if time.monotonic() > deadline:
                     raise AnswerTimeoutError(f"lockstep participant {who} is not on the bus after "
-                                             f"{self.config.answer_timeout_s} s")
+                                             f"{self.config.startup_timeout_s} s")
                 time.sleep(0.05)
             self.service.info("participant ready", service=who)
 
@@ -343,13 +348,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-mode", choices=MODES, help="override sim_bridge.mode (realtime or lockstep)")
     parser.add_argument("--seed", type=int, help="override sim_bridge.seed")
     parser.add_argument("--duration", type=float, help="override sim_bridge.duration_s [s]")
+    parser.add_argument("--serves", help="override sim_bridge.serves_file (docs/serves.md)")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     try:
         doc = load_deployment(args.config)
         bus = bus_from_arguments(bus_config(doc), args)
         table = dict(doc.get("sim_bridge", {}))
-        for key, value in (("mode", args.run_mode), ("seed", args.seed), ("duration_s", args.duration)):
+        for key, value in (("mode", args.run_mode), ("seed", args.seed), ("duration_s", args.duration),
+                           ("serves_file", args.serves)):
             if value is not None:
                 table[key] = value
         config = build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)

@@ -1,0 +1,305 @@
+"""`tt bench`: serve N balls to the whole stack and measure it: return rate with its Wilson interval,
+failure classes, landing accuracy, hitting-point prediction, hop latencies, real-time factor, plots.
+
+By default the real multi-process stack (router, sim_bridge, wam_driver, vision, planner) runs on a free
+loopback port; `--inprocess` runs the same cores in one process in the lockstep step order instead
+(faster, and the only way to use `--ball-source truth`, which skips rendering and vision: the planner
+then gets the true ball with 2 mm noise). Writes results.json, report.md and PNG plots to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from interfaces import keys
+from runtime.bus import BusConfig, open_session
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
+from runtime.inprocess import BallRecord, InProcessStack
+from runtime.report import summarize, write_results
+from runtime.up import SERVICES, Stack
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Collector:
+    """Listens to the bus during a multi-process run and builds the per-ball records and timings."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.records: dict[int, BallRecord] = {}
+        self.decided: list[int] = []
+        self.arrivals: dict[str, dict[int, int]] = defaultdict(dict)  # what -> seq -> wall arrival [ns]
+        self.sim_ns = 0
+        self.stroke: list[tuple[int, list[float]]] = []  # (t, q) from the driver
+        self.stages: list[tuple[int, str]] = []  # (t_obs, stage)
+        self._ball_in_play = 0
+
+    def attach(self, session: Any) -> list[Any]:
+        subs = []
+        for key, fn in ((keys.SIM_OUTCOME, self._on_outcome), (keys.SIM_BALL_TRUTH, self._on_truth),
+                        (keys.PLANNER_STATUS, self._on_status), (keys.WAM_STATE, self._on_wam_state),
+                        (keys.VISION_BALL, self._on_observation), (keys.camera_frame_key("cam_left"), self._on_frame),
+                        (keys.SIM_WAM_STATE, self._on_tick), (keys.SIM_WAM_TORQUE, self._on_torque)):
+            subs.append(session.declare_subscriber(key, self._wrap(fn)))
+        return subs
+
+    def _wrap(self, fn):
+        def on(sample):
+            now = time.monotonic_ns()
+            msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                fn(msg, now)
+        return on
+
+    def _on_truth(self, m, _now):
+        self.sim_ns = max(self.sim_ns, m.stamp_ns)
+        if m.in_play:
+            rec = self.records.get(m.ball_id)
+            if rec is None:
+                rec = self.records[m.ball_id] = BallRecord(m.ball_id, {"p_WB": list(m.p_WB), "v_WB": list(m.v_WB),
+                                                                       "w_WB": list(m.w_WB)}, None)
+            rec.truth.append((m.stamp_ns, list(m.p_WB)))
+            self._ball_in_play = m.ball_id
+
+    def _on_outcome(self, m, _now):
+        rec = self.records.setdefault(m.ball_id, BallRecord(m.ball_id, {}, None))
+        rec.outcome, rec.detail = m.outcome, m.detail
+        rec.landing_W = None if m.p_WL is None else list(m.p_WL)
+        rec.racket_contact_ns = m.contact_time_ns
+        self.decided.append(m.ball_id)
+
+    def _on_status(self, m, now):
+        if m.obs_seq is not None:
+            self.arrivals["status"][m.obs_seq] = now
+        self.stages.append((m.stamp_ns, m.stage))
+        rec = self.records.get(self._ball_in_play)
+        if rec is None or rec.outcome:
+            return
+        if m.p_WH is not None and m.hit_time_ns is not None:
+            rec.predictions.append((m.stamp_ns, list(m.p_WH), m.hit_time_ns))
+        if m.goal_bounce_xy_W is not None and rec.racket_contact_ns is None:
+            rec.goal_bounce_W, rec.goal_net_z = list(m.goal_bounce_xy_W), m.goal_net_z_W
+
+    def _on_wam_state(self, m, _now):
+        self.stroke.append((m.stamp_ns, list(m.q)))
+
+    def _on_observation(self, m, now):
+        self.arrivals["observation"][m.seq] = now
+
+    def _on_frame(self, m, now):
+        self.arrivals["frame"][m.seq] = now
+
+    def _on_tick(self, m, now):
+        self.arrivals["tick"][m.seq] = now
+
+    def _on_torque(self, m, now):
+        self.arrivals["torque"][m.seq] = now
+
+    def hop_latencies_ms(self) -> dict[str, dict[str, float]]:
+        """Wall time between a message and its answer, as seen by this listener [ms]."""
+        out = {}
+        for name, a, b in (("driver: arm state -> torque", "tick", "torque"),
+                           ("vision: frame -> observation", "frame", "observation"),
+                           ("planner: observation -> status", "observation", "status")):
+            d = [self.arrivals[b][s] - t for s, t in self.arrivals[a].items() if s in self.arrivals[b]]
+            if d:
+                d = np.array(d) / 1e6
+                out[name] = {"median": float(np.median(d)), "p99": float(np.percentile(d, 99)), "n": len(d)}
+        return out
+
+
+def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallRecord], dict[str, Any]]:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sim_args = ["-e", endpoint, "--run-mode", args.mode, "--seed", str(args.seed)]
+    if args.serves:
+        sim_args += ["--serves", str(args.serves)]
+    extra = {"router": ["-l", endpoint], "sim_bridge": sim_args}
+    for name in ("wam_driver", "vision", "planner"):
+        extra[name] = ["-e", endpoint]
+    stack = Stack(args.config, extra, log_file=out / "stack.log")
+    collector = Collector()
+    stack.start("router", "runtime.router")
+    session = None
+    try:
+        deadline = time.monotonic() + 60
+        while session is None:
+            try:
+                session = open_session(BusConfig(connect=(endpoint,)))
+            except ConnectionError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        subs = collector.attach(session)
+        for name in ("sim_bridge", "wam_driver", "vision", "planner"):
+            stack.start(name, SERVICES[name])
+        started, sim0 = time.monotonic(), None
+        shown = 0
+        while True:
+            dead = stack.dead()
+            if dead:
+                raise RuntimeError(f"{dead[0]} exited with code {dead[1]} (log: {out / 'stack.log'})")
+            with collector.lock:
+                decided = [b for b in collector.decided if collector.records[b].outcome != "bad_serve"]
+                if sim0 is None and collector.sim_ns:
+                    sim0, wall0 = collector.sim_ns, time.monotonic()
+                new = decided[shown:]
+                rows = [(b, collector.records[b].outcome) for b in new]
+            for i, (b, outcome) in enumerate(rows, start=shown + 1):
+                ret = sum(collector.records[x].outcome == "returned" for x in decided[:i])
+                print(f"ball {i}/{args.balls} (id {b}): {outcome:10s} return rate {ret}/{i} "
+                      f"({100 * ret / i:.0f} %)", flush=True)
+            shown = len(decided)
+            if shown >= args.balls:
+                break
+            time.sleep(0.05)
+        wall = time.monotonic() - wall0
+        with collector.lock:
+            sim_s = (collector.sim_ns - sim0) / 1e9
+            records = [collector.records[b] for b in collector.decided]
+            extra_meta = {"sim_time_s": sim_s, "wall_time_s": wall, "real_time_factor": sim_s / wall,
+                          "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started}
+            stroke = (list(collector.stroke), list(collector.stages))
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        stack.stop_all()
+    extra_meta["stroke"] = stroke
+    return records, extra_meta
+
+
+def run_inprocess(args: argparse.Namespace) -> tuple[list[BallRecord], dict[str, Any]]:
+    stack = InProcessStack(args.config, ball_source=args.ball_source, seed=args.seed,
+                           serves_file=args.serves, record_stroke=True)
+    count = [0, 0]
+
+    def progress(o):
+        if o.outcome == "bad_serve":
+            return
+        count[0] += 1
+        count[1] += o.outcome == "returned"
+        print(f"ball {count[0]}/{args.balls} (id {o.ball_id}): {o.outcome:10s} return rate {count[1]}/{count[0]} "
+              f"({100 * count[1] / count[0]:.0f} %)", flush=True)
+
+    records = stack.run(args.balls, on_outcome=progress)
+    st = stack.stats
+    sim_s = stack.world.time_ns / 1e9
+    timings = {name: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+               for name, v in (("planner_ms", st.planner_ms), ("vision_ms", st.vision_ms),
+                               ("driver_ms", [x / 1e3 for x in st.driver_us])) if v}
+    return records, {"sim_time_s": sim_s, "wall_time_s": st.wall_s, "real_time_factor": sim_s / st.wall_s,
+                     "timings_ms": timings, "stroke": (stack.stroke, stack.stages),
+                     "counters": {"planner": vars(stack.planner.counters),
+                                  "driver": {k: v for k, v in stack.driver.counters.items() if v}}}
+
+
+def stroke_plot(out: Path, records: list[BallRecord], stroke: tuple[list, list]) -> dict[str, str]:
+    """The paper's Fig. 2: racket x, y, z over one stroke of a returned ball, coloured by stage."""
+    q_hist, stages = stroke
+    hit = next((r for r in records if r.outcome == "returned" and r.racket_contact_ns), None)
+    if hit is None or not q_hist or not stages:
+        return {}
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pinocchio as pin
+
+    from services.arm_model import load_arm_model
+
+    arm = load_arm_model()
+    data = arm.new_data()
+    t_hit = hit.racket_contact_ns
+    t0, t1 = t_hit - 1_200_000_000, t_hit + 1_000_000_000
+    ts, ps = [], []
+    for t, q in q_hist:
+        if t0 <= t <= t1:
+            pin.framesForwardKinematics(arm.model, data, np.asarray(q))
+            ts.append((t - t_hit) / 1e9)
+            ps.append(data.oMf[arm.racket_frame].translation.copy())
+    if not ts:
+        return {}
+    ps = np.array(ps)
+    st_t = np.array([t for t, _ in stages])
+    st_s = [s for _, s in stages]
+    colors = {"awaiting": "tab:green", "preparation": "m", "hitting": "k", "finishing": "tab:red"}
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for k, (ax, name) in enumerate(zip(axes, "xyz", strict=True)):
+        for i in range(len(ts) - 1):
+            j = max(int(np.searchsorted(st_t, t_hit + ts[i] * 1e9, side="right")) - 1, 0)
+            ax.plot(ts[i:i + 2], ps[i:i + 2, k], color=colors.get(st_s[j], "gray"), lw=2)
+        ax.set_ylabel(f"racket {name} [m]")
+        ax.axvline(0.0, color="gray", lw=0.5)
+    axes[-1].set_xlabel("time from the hit [s]")
+    axes[0].set_title(f"one stroke (ball {hit.ball_id}): awaiting green, preparation magenta, hitting black, "
+                      "finishing red", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "stroke.png", dpi=120)
+    plt.close(fig)
+    return {"the paper's Fig. 2: one stroke by stage": "stroke.png"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tt bench", description=__doc__)
+    parser.add_argument("--balls", type=int, default=20, help="balls to score (bad serves not counted)")
+    parser.add_argument("--seed", type=int, default=0, help="launcher seed")
+    parser.add_argument("--serves", type=Path, help="replay this serve file (docs/serves.md)")
+    parser.add_argument("--ball-source", choices=("vision", "truth"), default="vision")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--inprocess", action="store_true", help="all cores in one process, lockstep order")
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
+    parser.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for results and plots")
+    args = parser.parse_args(argv)
+    if args.balls < 1:
+        parser.error("--balls must be at least 1")
+    if args.ball_source == "truth" and not args.inprocess:
+        parser.error("--ball-source truth needs --inprocess (the multi-process stack always sees through vision)")
+    if args.inprocess and args.mode == "realtime":
+        parser.error("--inprocess runs in the lockstep order only")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        load_deployment(args.config)
+    except ConfigError as exc:
+        print(f"tt bench: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    interrupted = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
+    try:
+        records, meta = run_inprocess(args) if args.inprocess else run_multiprocess(args, args.out)
+    except (RuntimeError, ConnectionError) as exc:
+        print(f"tt bench: {exc}", file=sys.stderr)
+        return 1
+    stroke = meta.pop("stroke")
+    served = args.serves is not None
+    meta.update({"command": "tt bench " + shlex.join(argv if argv is not None else sys.argv[1:]),
+                 "mode": args.mode, "ball_source": args.ball_source, "seed": args.seed,
+                 "inprocess": args.inprocess, "serves_file": str(args.serves) if served else None})
+    summary = summarize(records, meta)
+    write_results(args.out, records, summary, stroke_plot(args.out, records, stroke))
+    lo, hi = summary["return_rate_wilson95"]
+    print(f"\nreturn rate {100 * summary['return_rate']:.1f} % ({summary['returned']}/{summary['balls']}), "
+          f"95 % Wilson {100 * lo:.1f}-{100 * hi:.1f} %; outcomes {summary['outcomes']}")
+    if served:
+        print(f"replayed {args.serves}: {summary['returned']} of {summary['balls']} returned")
+    print(f"real-time factor {meta['real_time_factor']:.2f}; results in {args.out}/ (report.md, results.json)")
+    return 0

@@ -1,0 +1,203 @@
+"""Results of a benchmark run: results.json, report.md and the plots, from per-ball records.
+
+Shared by `tt bench` (multi-process) and in-process runs, so both report the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from interfaces.messages import OUTCOMES
+
+TABLE_HALF_X, TABLE_HALF_Y = 0.7625, 1.37  # [m]
+#: Time-before-hit bins [s] of the prediction-error table.
+PREDICTION_BINS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 1.0)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def plane_crossing(rec: Any, y_plane: float) -> tuple[int, np.ndarray] | None:
+    """When and where the ball's centre really crossed y = y_plane moving toward the robot (ground truth,
+    linear between 2 ms samples), if it did before it was hit."""
+    if len(rec.truth) < 2:
+        return None
+    t = np.array([s for s, _ in rec.truth], dtype=np.int64)
+    p = np.array([q for _, q in rec.truth])
+    if rec.racket_contact_ns is not None:
+        keep = t <= rec.racket_contact_ns
+        t, p = t[keep], p[keep]
+    past = np.nonzero((p[1:, 1] <= y_plane) & (p[:-1, 1] > y_plane))[0]
+    if past.size == 0:
+        return None
+    i = int(past[0])
+    s = (p[i, 1] - y_plane) / (p[i, 1] - p[i + 1, 1])
+    return int(t[i] + s * (t[i + 1] - t[i])), p[i] + s * (p[i + 1] - p[i])
+
+
+def prediction_errors(records: list[Any]) -> list[tuple[float, float, float]]:
+    """(time before the crossing [s], hitting-point position error [m], hit-time error [s]) per
+    prediction: the predicted virtual hitting point p_WH and its time against the ball's real crossing of
+    the same plane y = p_WH.y (balls hit before the plane are left out: there is no crossing to compare)."""
+    rows = []
+    for rec in records:
+        for t_obs, p_WH, t_pred in rec.predictions:
+            crossing = plane_crossing(rec, p_WH[1])
+            if crossing is None or t_obs >= crossing[0]:
+                continue
+            t_cross, p_cross = crossing
+            rows.append(((t_cross - t_obs) / 1e9, float(np.linalg.norm(np.asarray(p_WH) - p_cross)),
+                         (t_pred - t_cross) / 1e9))
+    return rows
+
+
+def summarize(records: list[Any], meta: dict[str, Any]) -> dict[str, Any]:
+    counted = [r for r in records if r.outcome != "bad_serve"]
+    n = len(counted)
+    returned = sum(r.outcome == "returned" for r in counted)
+    lo, hi = wilson_interval(returned, n)
+    classes = Counter(r.outcome for r in records)
+    landing_errors = [math.dist(r.landing_W[:2], r.goal_bounce_W) for r in counted
+                      if r.outcome == "returned" and r.landing_W and r.goal_bounce_W]
+    rows = prediction_errors(counted)
+    table = []
+    for a, b in zip(PREDICTION_BINS[:-1], PREDICTION_BINS[1:], strict=True):
+        sel = [(e, te) for dt, e, te in rows if a <= dt < b]
+        if sel:
+            es, ts = np.array([e for e, _ in sel]), np.abs(np.array([t for _, t in sel]))
+            table.append({"before_hit_s": [a, b], "n": len(sel), "position_median_m": float(np.median(es)),
+                          "position_p95_m": float(np.percentile(es, 95)), "time_median_s": float(np.median(ts)),
+                          "time_p95_s": float(np.percentile(ts, 95))})
+    return {
+        **meta,
+        "balls": n, "returned": returned, "return_rate": returned / n if n else 0.0,
+        "return_rate_wilson95": [lo, hi],
+        "outcomes": {k: classes[k] for k in OUTCOMES if classes[k]},
+        "landing_error_to_target_m": {"median": float(np.median(landing_errors)) if landing_errors else None,
+                                      "p95": float(np.percentile(landing_errors, 95)) if landing_errors else None,
+                                      "n": len(landing_errors)},
+        "prediction_error_by_time_before_hit": table,
+    }
+
+
+def write_results(out: Path, records: list[Any], summary: dict[str, Any], extra_plots: dict | None = None) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    ball_rows = []
+    for r in records:
+        d = asdict(r)
+        d.pop("truth")  # large; the summary keeps what is derived from it
+        ball_rows.append(d)
+    (out / "results.json").write_text(json.dumps({"summary": summary, "balls": ball_rows}, indent=1))
+    plots = _plots(out, records, summary)
+    if extra_plots:
+        plots.update(extra_plots)
+    (out / "report.md").write_text(_report_md(summary, plots))
+
+
+def _plots(out: Path, records: list[Any], summary: dict[str, Any]) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plots = {}
+    fig, ax = plt.subplots(figsize=(5, 8))
+    ax.add_patch(plt.Rectangle((-TABLE_HALF_X, -TABLE_HALF_Y), 2 * TABLE_HALF_X, 2 * TABLE_HALF_Y,
+                               color="#1f4e9c", alpha=0.25))
+    ax.axhline(0.0, color="k", lw=2)
+    colors = {"returned": "tab:green", "out": "tab:red", "net": "tab:orange", "own_side": "tab:purple"}
+    for r in records:
+        if r.goal_bounce_W and r.outcome != "bad_serve":
+            ax.plot(*r.goal_bounce_W, "x", color="gray", ms=5)
+        if r.landing_W and r.racket_contact_ns is not None:
+            ax.plot(r.landing_W[0], r.landing_W[1], "o", ms=4, color=colors.get(r.outcome, "black"))
+            if r.goal_bounce_W:
+                ax.plot([r.goal_bounce_W[0], r.landing_W[0]], [r.goal_bounce_W[1], r.landing_W[1]], color="gray",
+                        lw=0.5)
+    ax.set_xlim(-1.2, 1.2)
+    ax.set_ylim(-1.6, 2.4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m] (robot's end at -1.37)")
+    ax.set_title("landing points (dots) and targets (x)")
+    fig.tight_layout()
+    fig.savefig(out / "landing.png", dpi=120)
+    plt.close(fig)
+    plots["landing points and targets"] = "landing.png"
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    classes = summary["outcomes"]
+    ax.bar(list(classes), list(classes.values()), color=[colors.get(k, "gray") for k in classes])
+    lo, hi = summary["return_rate_wilson95"]
+    ax.set_title(f"outcomes of {summary['balls']} balls: return rate {100 * summary['return_rate']:.1f} % "
+                 f"(95 % Wilson {100 * lo:.1f}-{100 * hi:.1f} %)")
+    ax.set_ylabel("balls")
+    fig.tight_layout()
+    fig.savefig(out / "outcomes.png", dpi=120)
+    plt.close(fig)
+    plots["outcome classes and return rate"] = "outcomes.png"
+
+    rows = prediction_errors([r for r in records if r.outcome != "bad_serve"])
+    if rows:
+        dt, e, te = (np.array(x) for x in zip(*rows, strict=True))
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
+        a1.semilogy(dt, np.maximum(e, 1e-4), ".", ms=2)
+        a1.set_xlabel("time before the crossing [s]")
+        a1.set_ylabel("hitting point error [m]")
+        a2.plot(dt, 1e3 * te, ".", ms=2)
+        a2.set_xlabel("time before the crossing [s]")
+        a2.set_ylabel("hit time error [ms]")
+        fig.suptitle("prediction of the virtual hitting point")
+        fig.tight_layout()
+        fig.savefig(out / "prediction.png", dpi=120)
+        plt.close(fig)
+        plots["prediction error against time before the hit"] = "prediction.png"
+    return plots
+
+
+def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
+    lo, hi = s["return_rate_wilson95"]
+    lines = [f"# Benchmark: {s['balls']} balls", "",
+             f"- command: `{s.get('command', '')}`",
+             f"- mode {s.get('mode')}, ball source {s.get('ball_source')}, seed {s.get('seed')}, "
+             f"{'in one process' if s.get('inprocess') else 'multi-process over Zenoh'}",
+             f"- **return rate {100 * s['return_rate']:.1f} %** ({s['returned']}/{s['balls']}), 95 % Wilson "
+             f"interval {100 * lo:.1f}-{100 * hi:.1f} % (the paper: 73 %)",
+             f"- sim time {s.get('sim_time_s', 0):.1f} s in {s.get('wall_time_s', 0):.1f} s wall: real-time factor "
+             f"{s.get('real_time_factor', 0):.2f}"]
+    le = s["landing_error_to_target_m"]
+    if le["median"] is not None:
+        lines.append(f"- landing point to target: median {100 * le['median']:.1f} cm, p95 {100 * le['p95']:.1f} cm "
+                     f"({le['n']} returns)")
+    lines += ["", "## Outcomes", "", "| outcome | balls |", "| --- | --- |"]
+    lines += [f"| {k} | {v} |" for k, v in s["outcomes"].items()]
+    if s["prediction_error_by_time_before_hit"]:
+        lines += ["", "## Hitting-point prediction against time before the hit", "",
+                  "Against the ball's real crossing of the predicted point's plane (ground truth).", "",
+                  "| before hit [s] | n | position median [mm] | p95 [mm] | time median [ms] | p95 [ms] |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for row in s["prediction_error_by_time_before_hit"]:
+            a, b = row["before_hit_s"]
+            lines.append(f"| {a:.2f}-{b:.2f} | {row['n']} | {1e3 * row['position_median_m']:.1f} | "
+                         f"{1e3 * row['position_p95_m']:.1f} | {1e3 * row['time_median_s']:.1f} | "
+                         f"{1e3 * row['time_p95_s']:.1f} |")
+    for key in ("timings_ms", "counters"):
+        if s.get(key):
+            lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(s[key], indent=1), "```"]
+    lines += ["", "## Plots", ""] + [f"![{title}]({path})" for title, path in plots.items()]
+    return "\n".join(lines) + "\n"
