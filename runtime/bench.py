@@ -133,7 +133,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         sim_args += ["--serves", str(args.serves)]
     extra = {"router": ["-l", endpoint], "sim_bridge": sim_args}
     for name in ("wam_driver", "vision", "planner"):
-        extra[name] = ["-e", endpoint]
+        extra[name] = ["-e", endpoint, "--run-mode", args.mode]
     stack = Stack(args.config, extra, log_file=out / "stack.log")
     collector = Collector()
     stack.start("router", "runtime.router")

@@ -49,3 +49,15 @@ def build(doc: dict[str, Any], name: str, factory: Any) -> Any:
         return factory(section(doc, name))
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"{doc['_path']}: {exc}") from exc
+
+
+RUN_MODES = ("realtime", "lockstep")
+
+
+def add_run_mode_argument(parser: Any) -> None:
+    parser.add_argument("--run-mode", choices=RUN_MODES, help="override the deployment's sim_bridge.mode")
+
+
+def is_lockstep(doc: dict[str, Any], override: str | None) -> bool:
+    """Every process must agree on the run mode: the deployment's sim_bridge.mode, or the override."""
+    return (override or doc.get("sim_bridge", {}).get("mode", "realtime")) == "lockstep"

@@ -125,7 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         sim_args += ["--run-mode", args.run_mode]
     if args.duration:
         sim_args += ["--duration", str(args.duration)]
-    stack = Stack(args.config, {"sim_bridge": sim_args})
+    services_args = ["--run-mode", args.run_mode] if args.run_mode else []
+    stack = Stack(args.config, {"sim_bridge": sim_args, "wam_driver": services_args, "vision": services_args,
+                                "planner": services_args})
     stopping = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stopping.set())
     signal.signal(signal.SIGTERM, lambda *_: stopping.set())

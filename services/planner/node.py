@@ -28,7 +28,15 @@ import numpy as np
 from interfaces import keys
 from interfaces.messages import BallObservation, Clock, JointTrajectory, WamState
 from runtime.bus import add_bus_arguments, bus_from_arguments
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.deployment import (
+    DEFAULT_CONFIG,
+    ConfigError,
+    add_run_mode_argument,
+    build,
+    bus_config,
+    is_lockstep,
+    load_deployment,
+)
 from runtime.service import Service
 from services.arm_model import DEFAULT_WAM_MJCF, load_arm_model
 from services.planner.config import PlannerConfig
@@ -142,12 +150,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.planner", description=__doc__)
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     add_bus_arguments(parser)
+    add_run_mode_argument(parser)
     args = parser.parse_args(argv)
     try:
         doc = load_deployment(args.config)
         bus = bus_from_arguments(bus_config(doc), args)
         node_config, config = build(doc, "planner", split_config)
-        lockstep = doc.get("sim_bridge", {}).get("mode", "realtime") == "lockstep"
+        lockstep = is_lockstep(doc, args.run_mode)
     except ConfigError as exc:
         print(f"planner: {exc}", file=sys.stderr)
         return 2

@@ -21,7 +21,15 @@ from typing import Any
 from interfaces import keys
 from interfaces.messages import CameraCalibration
 from runtime.bus import add_bus_arguments, bus_from_arguments, config_from_table
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.deployment import (
+    DEFAULT_CONFIG,
+    ConfigError,
+    add_run_mode_argument,
+    build,
+    bus_config,
+    is_lockstep,
+    load_deployment,
+)
 from runtime.service import Service
 from services.vision.calibration import read_calibrations
 from services.vision.core import FrameSetAssembler, VisionConfig, VisionCore, configure_opencv
@@ -158,12 +166,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.vision", description=__doc__)
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     add_bus_arguments(parser)
+    add_run_mode_argument(parser)
     args = parser.parse_args(argv)
     try:
         doc = load_deployment(args.config)
         bus = bus_from_arguments(bus_config(doc), args)
         config = build(doc, "vision", VisionNodeConfig.from_toml)
-        lockstep = doc.get("sim_bridge", {}).get("mode", "realtime") == "lockstep"
+        lockstep = is_lockstep(doc, args.run_mode)
     except ConfigError as exc:
         print(f"vision: {exc}", file=sys.stderr)
         return 2

@@ -20,7 +20,15 @@ from pathlib import Path
 from interfaces import keys
 from interfaces.messages import JointTrajectory
 from runtime.bus import add_bus_arguments, bus_from_arguments
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.deployment import (
+    DEFAULT_CONFIG,
+    ConfigError,
+    add_run_mode_argument,
+    build,
+    bus_config,
+    is_lockstep,
+    load_deployment,
+)
 from runtime.service import Service
 from services.wam_driver.backends import BackendError, create_backend
 from services.wam_driver.config import DriverConfig
@@ -116,12 +124,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.wam_driver", description=__doc__)
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     add_bus_arguments(parser)
+    add_run_mode_argument(parser)
     args = parser.parse_args(argv)
     try:
         doc = load_deployment(args.config)
         bus = bus_from_arguments(bus_config(doc), args)
         config = build(doc, "wam_driver", DriverConfig.from_toml)
-        lockstep = doc.get("sim_bridge", {}).get("mode", "realtime") == "lockstep"
+        lockstep = is_lockstep(doc, args.run_mode)
     except ConfigError as exc:
         print(f"wam_driver: {exc}", file=sys.stderr)
         return 2

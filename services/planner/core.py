@@ -1,0 +1,451 @@
+# ruff: noqa: N815  -- monogram field names (p_WH, goal_bounce_xy_W) are the project style (DESIGN.md 5)
+"""PlannerCore: the planner's pure core, fed by the node with observations and arm states.
+
+Per ball observation (``on_observation``): refuse it if it is NaN, out of order or from the future;
+update the ball estimator; summarise the ball (tracked, incoming, virtual hitting point); step the stage
+machine; carry out its command (a posture move, or plan/re-plan hitting + finishing: goal solver, IK,
+hitting joint velocity, quintic trajectories, limit checks, with other goals and other hitting planes
+when a plan is infeasible); answer with the new trajectory, if any, and a status.
+
+Every trajectory starts at t0 = observation stamp + latency_ns, from the state of the previously sent
+trajectory at t0 (position, velocity, acceleration), so it splices continuously onto what the driver
+is executing; the first one starts from the measured arm state (``on_arm_state``). Trajectories end at
+rest, and after its end a trajectory's state is its end point at rest (the driver holds it).
+
+No Zenoh, no threads, no clock: time is the stamps. Random goal targets come from the numpy Generator
+passed in, so a run is reproducible from its seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from itertools import islice
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from interfaces.messages import JointTrajectory, PlannerStatus
+from services.arm_model import ArmModel
+from services.planner import ball_model, goal_solver
+from services.planner.config import PlannerConfig
+from services.planner.estimator import BallEstimator, UpdateStatus
+from services.planner.fsm import (
+    BallSituation,
+    Command,
+    Decision,
+    HitRecord,
+    Stage,
+    StageMachine,
+    VirtualHittingPoint,
+)
+from services.planner.goal_solver import Goal, GoalTarget
+from services.planner.ik import IKResult, IKSolver, hit_joint_velocity
+from services.planner.trajectory_planner import JointState, Plan, TrajectoryPlanner, state_at
+
+__all__ = ["HitAttempt", "PlannerCore", "PlannerCounters", "PlannerOutput", "StatusReport"]
+
+
+@dataclass
+class PlannerCounters:
+    """Counts since construction, for the node's status and for tests."""
+
+    observations: int = 0  # on_observation calls
+    accepted: int = 0  # positions the estimator took (fused or buffered for a new track)
+    not_seen: int = 0  # "not seen" observations (p_WB None)
+    refused_nan: int = 0  # p_WB not finite or not 3 values
+    refused_future: int = 0  # stamp later than the latest known time + future_tolerance_ns
+    refused_out_of_order: int = 0  # stamp not after the previous observation's
+    estimator_rejected: int = 0  # outliers and other estimator refusals
+    arm_states: int = 0
+    arm_states_refused: int = 0  # NaN or out of order
+    trajectories: int = 0  # trajectories sent
+    hit_plans: int = 0  # hitting stages started
+    replans: int = 0  # hitting plans re-planned because the hitting point moved
+    infeasible_plans: int = 0  # plan attempts (hit or posture) that failed a check
+    hit_plan_failures: int = 0  # plan/re-plan commands that found no feasible plan at all
+    lost_balls: int = 0  # hitting aborted because the ball was lost
+
+
+@dataclass(frozen=True)
+class StatusReport:
+    """PlannerStatus fields (interfaces.messages) without obs_seq, which only the node knows."""
+
+    stamp_ns: int
+    stage: str
+    track_id: int | None
+    p_WH: np.ndarray | None  # virtual hitting point (ball centre at the hit) [m], W
+    hit_time_ns: int | None
+    goal_bounce_xy_W: np.ndarray | None  # [m]
+    goal_net_z_W: float | None  # [m]
+    trajectory_seq: int | None
+    reason: str
+
+    def to_message(self, obs_seq: int | None) -> PlannerStatus:
+        """The bus message answering the observation obs_seq."""
+        return PlannerStatus(stamp_ns=self.stamp_ns, obs_seq=obs_seq, stage=self.stage, track_id=self.track_id,
+                             p_WH=self.p_WH, hit_time_ns=self.hit_time_ns, goal_bounce_xy_W=self.goal_bounce_xy_W,
+                             goal_net_z_W=self.goal_net_z_W, trajectory_seq=self.trajectory_seq,
+                             reason=_clip_utf8(self.reason, 256))
+
+
+PlannerOutput = JointTrajectory | StatusReport
+
+
+@dataclass(frozen=True)
+class HitAttempt:
+    """One try at a hitting plan: the goal, the IK and the checked trajectory, or why it failed."""
+
+    ok: bool
+    reason: str | None
+    vhp: VirtualHittingPoint
+    target: GoalTarget
+    goal: Goal | None = None
+    ik: IKResult | None = None
+    qd_hit: np.ndarray | None = None
+    plan: Plan | None = None
+
+
+class PlannerCore:
+    """The planner: estimator + stage machine + goal solver + IK + trajectories, driven by stamps."""
+
+    def __init__(self, config: PlannerConfig, arm: ArmModel, rng: np.random.Generator):
+        self.config = config
+        self.arm = arm
+        self.rng = rng
+        self.estimator = BallEstimator(config.estimator, config.ball)
+        self.fsm = StageMachine(config)
+        self.ik = IKSolver(arm, config.ik)
+        self.trajectories = TrajectoryPlanner(arm, config.checks, config.posture_speed, config.min_move_s)
+        self.counters = PlannerCounters()
+        self._traj: JointTrajectory | None = None  # last trajectory sent
+        self._going_to: str | None = None  # what the last trajectory does: 'awaiting', 'preparation', 'hit'
+        self._seq = 0
+        self._last_obs_ns: int | None = None
+        self._latest_ns: int | None = None  # latest time known from arm states and the clock
+        self._arm: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp_ns, q, qd) measured
+        self._last_seen_ns: int | None = None
+        self._plane_cursor = 0  # next virtual hitting plane to try for a first plan
+        self._replan_failures = 0  # failed re-plan attempts since the last plan: rotates the re-plan candidates
+        self._vhp_cache: tuple[tuple[int, int, int] | None, dict[float, VirtualHittingPoint | None]] = (None, {})
+        self._q_awaiting = np.asarray(config.q_awaiting, dtype=float)
+        self._q_preparation = np.asarray(config.q_preparation, dtype=float)
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def on_arm_state(self, stamp_ns: int, q: ArrayLike, qd: ArrayLike) -> bool:
+        """The driver's arm state (measured) at stamp_ns: the start of the first plan. False if refused."""
+        stamp_ns = _as_stamp(stamp_ns)
+        q_arr, qd_arr = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+        shapes_ok = q_arr.shape == (7,) and qd_arr.shape == (7,)
+        if not (shapes_ok and np.all(np.isfinite(q_arr)) and np.all(np.isfinite(qd_arr))):
+            self.counters.arm_states_refused += 1
+            return False
+        if self._arm is not None and stamp_ns < self._arm[0]:
+            self.counters.arm_states_refused += 1
+            return False
+        self.counters.arm_states += 1
+        self._arm = (stamp_ns, q_arr.copy(), qd_arr.copy())
+        self._advance_time(stamp_ns)
+        return True
+
+    def on_clock(self, stamp_ns: int) -> None:
+        """The current time (tt/clock in simulation), for refusing observations from the future."""
+        self._advance_time(_as_stamp(stamp_ns))
+
+    def on_observation(self, stamp_ns: int, p_WB: ArrayLike | None) -> list[PlannerOutput]:
+        """One observation (ball centre p_WB [m] in W captured at stamp_ns, or None: not seen).
+
+        Returns the outputs in the order to publish them: a JointTrajectory if one was planned, then
+        a StatusReport (always, also for a refused observation).
+        """
+        stamp_ns = _as_stamp(stamp_ns)
+        c = self.counters
+        c.observations += 1
+        p = None
+        if p_WB is not None:
+            p = np.asarray(p_WB, dtype=float)
+            if p.shape != (3,) or not np.all(np.isfinite(p)):
+                c.refused_nan += 1
+                return [self._status(stamp_ns, f"refused observation: p_WB {p_WB!r} is not 3 finite values")]
+        if self._last_obs_ns is not None and stamp_ns <= self._last_obs_ns:
+            c.refused_out_of_order += 1
+            return [self._status(stamp_ns, f"refused observation: stamp {stamp_ns} ns not after the previous "
+                                           f"{self._last_obs_ns} ns")]
+        if self._latest_ns is not None and stamp_ns > self._latest_ns + self.config.future_tolerance_ns:
+            c.refused_future += 1
+            return [self._status(stamp_ns, f"refused observation: stamp {stamp_ns} ns is "
+                                           f"{(stamp_ns - self._latest_ns) / 1e6:.1f} ms after the latest known time")]
+        self._last_obs_ns = stamp_ns
+        if p is None:
+            c.not_seen += 1
+        else:
+            status = self.estimator.update(stamp_ns, p)
+            if status in (UpdateStatus.ACCEPTED, UpdateStatus.NEW_TRACK, UpdateStatus.INITIALIZING):
+                c.accepted += 1
+                self._last_seen_ns = stamp_ns
+            else:
+                c.estimator_rejected += 1
+        ball = self.situation(stamp_ns)
+        decision = self.fsm.step(stamp_ns, ball)
+        outputs: list[PlannerOutput] = []
+        reason = self._execute(stamp_ns, ball, decision, outputs)
+        outputs.append(self._status(stamp_ns, reason))
+        return outputs
+
+    # -- state -----------------------------------------------------------------------------------
+    @property
+    def stage(self) -> Stage:
+        return self.fsm.stage
+
+    @property
+    def last_trajectory(self) -> JointTrajectory | None:
+        return self._traj
+
+    def situation(self, t_ns: int) -> BallSituation:
+        """The ball as the stage machine sees it at t_ns (virtual hitting point only for incoming balls)."""
+        est = self.estimator.estimate()
+        if est is None:
+            return replace(BallSituation.none(), last_seen_ns=self._last_seen_ns)
+        cfg = self.config
+        tracked = t_ns - est.stamp_ns <= cfg.lost_timeout_ns
+        vhp = None
+        if tracked and est.v_WB[1] < -cfg.incoming_speed:
+            hit = self.fsm.hit
+            planes = (hit.vhp.y_plane,) if self.fsm.stage is Stage.HITTING and hit is not None else cfg.planes
+            for y in planes:
+                vhp = self._predict_vhp(y)
+                if vhp is not None:
+                    break
+        return BallSituation(tracked, est.ball_id, est.p_WB, est.v_WB, vhp, self._last_seen_ns)
+
+    # -- commands --------------------------------------------------------------------------------
+    def _execute(self, t_ns: int, ball: BallSituation, decision: Decision, out: list[PlannerOutput]) -> str:
+        cmd = decision.command
+        if cmd is Command.MOVE_AWAITING:
+            if decision.aborted:
+                self.counters.lost_balls += 1
+            return self._move(t_ns, "awaiting", self._q_awaiting, decision.reason, out)
+        if cmd is Command.MOVE_PREPARATION:
+            return self._move(t_ns, "preparation", self._q_preparation, decision.reason, out)
+        if cmd in (Command.PLAN_HIT, Command.REPLAN_HIT):
+            return self._plan_hit(t_ns, ball, cmd is Command.REPLAN_HIT, decision.reason, out)
+        return decision.reason
+
+    def _move(self, t_ns: int, name: str, q_goal: np.ndarray, reason: str, out: list[PlannerOutput]) -> str:
+        """Plan a posture move unless the last trajectory already goes there."""
+        if self._going_to == name:
+            return reason
+        t0 = t_ns + self.config.latency_ns
+        start = self._start_state(t0)
+        if start is None:
+            return f"{reason}; no arm state yet, nothing planned"
+        plan = self.trajectories.to_posture(t0, start, q_goal)
+        if not plan.ok:
+            self.counters.infeasible_plans += 1
+            return f"{reason}; move to the {name} posture infeasible: {plan.reason}"
+        self._send(t_ns, plan, out)
+        self._going_to = name
+        return reason
+
+    def _plan_hit(self, t_ns: int, ball: BallSituation, replan: bool, reason: str,
+                  out: list[PlannerOutput]) -> str:
+        """Try up to max_attempts_per_update (hitting point, goal target) candidates; send the first that fits."""
+        cfg = self.config
+        t0 = t_ns + cfg.latency_ns
+        start = self._start_state(t0)
+        if start is None:
+            return f"{reason}; no arm state yet, nothing planned"
+        why: list[str] = []
+        for vhp, target, q_warm in islice(self._candidates(t0, ball, replan, why), cfg.max_attempts_per_update):
+            attempt = self.attempt_hit(t0, start, vhp, target, q_warm)
+            if attempt.ok:
+                self._replan_failures = 0
+                return self._hit_found(t_ns, ball, attempt, replan, reason, out)
+            self.counters.infeasible_plans += 1
+            self._replan_failures += replan
+            why.append(f"y={vhp.y_plane:.2f}: {attempt.reason}")
+        self.counters.hit_plan_failures += 1
+        summary = "; ".join(why[:2]) + (f"; +{len(why) - 2} more" if len(why) > 2 else "")
+        failed = self.fsm.hit_failed(t_ns, ball, summary or "no attempt possible", replan)
+        if failed.command is Command.MOVE_PREPARATION:
+            return self._move(t_ns, "preparation", self._q_preparation, failed.reason, out)
+        if failed.command is Command.MOVE_AWAITING:
+            return self._move(t_ns, "awaiting", self._q_awaiting, failed.reason, out)
+        return failed.reason
+
+    def _candidates(self, t0_ns: int, ball: BallSituation, replan: bool,
+                    why: list[str]) -> Iterator[tuple[VirtualHittingPoint, GoalTarget, np.ndarray | None]]:
+        """(hitting point, goal target, IK warm start) to try, best first; reasons for skipped planes in why.
+
+        First plan: the planes in turn (the cursor carries on over observations, so successive tries
+        visit every plane), each with a fresh goal target. Re-plan: the plan's plane with the plan's
+        target and posture as warm start, then the plane the ball reaches at the planned hit time
+        (another hitting point at the same timing), then the other planes and fresh targets; after
+        failed attempts the list is rotated, so that one attempt per observation still visits them all.
+        """
+        cfg = self.config
+        min_s = cfg.min_replan_s if replan else cfg.min_hit_s
+
+        def usable(y: float) -> VirtualHittingPoint | None:
+            vhp = ball.vhp if ball.vhp is not None and y == ball.vhp.y_plane else self._predict_vhp(y)
+            if vhp is None:
+                why.append(f"y={y:.2f}: the ball does not cross it")
+                return None
+            if (vhp.t_ns - t0_ns) / 1e9 < min_s:
+                why.append(f"y={y:.2f}: too late ({(vhp.t_ns - t0_ns) / 1e6:.0f} ms)")
+                return None
+            out_of_reach = self.ik.reach_check(vhp.p_WB)
+            if out_of_reach is not None:
+                why.append(f"y={y:.2f}: {out_of_reach}")
+                return None
+            return vhp
+
+        if replan:
+            hit = self.fsm.hit
+            assert hit is not None
+            order: list[tuple[float, bool]] = [(hit.vhp.y_plane, True)]
+            y_same = self._plane_at_time(hit.t_hit_ns)
+            if y_same is not None:
+                order.append((y_same, True))
+            order += [(y, False) for y in sorted(cfg.planes, key=lambda y: abs(y - hit.vhp.y_plane))]
+            order.append((hit.vhp.y_plane, False))
+            k = self._replan_failures % len(order)  # after failures, start further down the list
+            for y, keep in order[k:] + order[:k]:
+                vhp = usable(y)
+                if vhp is not None:
+                    yield vhp, (hit.target if keep else cfg.goal.sample(self.rng)), hit.q_hit
+            return
+        planes = cfg.planes
+        for _ in range(cfg.max_goal_tries):
+            for _ in range(len(planes)):
+                y = planes[self._plane_cursor % len(planes)]
+                self._plane_cursor += 1
+                vhp = usable(y)
+                if vhp is not None:
+                    yield vhp, cfg.goal.sample(self.rng), None
+
+    def _plane_at_time(self, t_ns: int) -> float | None:
+        """The plane y the ball is predicted on at t_ns, if it is a usable hitting plane there."""
+        est = self.estimator.estimate()
+        if est is None or t_ns <= est.stamp_ns:
+            return None
+        # the mean only (estimator.predict also carries the covariance through the Jacobians: 10x the cost)
+        p_WB, v_WB, _ = ball_model.propagate(est.p_WB, est.v_WB, (t_ns - est.stamp_ns) / 1e9, self.config.ball)
+        if not v_WB[1] < 0.0:
+            return None
+        y = float(p_WB[1])
+        if not y < -self.config.ball.half_length:
+            return None
+        return round(y, 4)
+
+    def _hit_found(self, t_ns: int, ball: BallSituation, attempt: HitAttempt, replan: bool, reason: str,
+                   out: list[PlannerOutput]) -> str:
+        assert attempt.plan is not None and attempt.ik is not None and attempt.qd_hit is not None
+        self._send(t_ns, attempt.plan, out)
+        self._going_to = "hit"
+        assert attempt.goal is not None
+        record = HitRecord(attempt.vhp, attempt.target, ball.track_id, attempt.ik.q, attempt.qd_hit,
+                           attempt.plan.end_ns, attempt.goal.n_W, attempt.goal.v_racket_W, attempt.goal.O_W)
+        if replan:
+            self.counters.replans += 1
+        else:
+            self.counters.hit_plans += 1
+        done = self.fsm.hit_planned(record, replan)
+        return f"{reason}; {done.reason}"
+
+    def attempt_hit(self, t0_ns: int, start: JointState, vhp: VirtualHittingPoint, target: GoalTarget,
+                    q_warm: np.ndarray | None = None) -> HitAttempt:
+        """Goal -> IK -> hitting joint velocity -> hitting + finishing quintics -> limit checks."""
+        cfg = self.config
+        goal = goal_solver.solve_goal(vhp.p_WB, vhp.v_WB, target, cfg.ball, cfg.goal_solver)
+        if not goal.feasible:
+            return HitAttempt(False, f"goal: {goal.reason}", vhp, target, goal)
+        if not (goal.clears_net and goal.lands_on_table and goal.clears_table_end):
+            return HitAttempt(False, "goal: the return would not clear the net / land on the table", vhp, target, goal)
+        n = goal.n_W
+        p_racket = vhp.p_WB - cfg.racket_contact_offset * n
+        ik = self.ik.solve(p_racket, n, q_warm)
+        if not ik.success:
+            return HitAttempt(False, f"IK: {ik.reason}", vhp, target, goal, ik)
+        hv = hit_joint_velocity(self.ik, ik.q, goal.v_racket_W, n if cfg.zero_tilt_rate else None,
+                                self.trajectories.qd_lim)
+        if not hv.ok:
+            return HitAttempt(False, f"hit velocity: {hv.reason}", vhp, target, goal, ik, hv.qd)
+        if cfg.q_finishing is None:
+            q_fin, T_fin = self.trajectories.follow_through(ik.q, hv.qd, cfg.finish_s, cfg.min_finish_s)
+        else:
+            q_fin, T_fin = np.asarray(cfg.q_finishing, dtype=float), cfg.finish_s
+        plan = self.trajectories.hitting(t0_ns, start, ik.q, hv.qd, vhp.t_ns, q_fin, T_fin)
+        if not plan.ok:
+            return HitAttempt(False, f"trajectory: {plan.reason}", vhp, target, goal, ik, hv.qd, plan)
+        return HitAttempt(True, None, vhp, target, goal, ik, hv.qd, plan)
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _predict_vhp(self, y_plane: float) -> VirtualHittingPoint | None:
+        """Crossing of y_W = y_plane after the bounce, cached per estimate (stamp) and plane."""
+        est = self.estimator.estimate()
+        if est is None:
+            return None
+        key = (est.stamp_ns, est.ball_id, est.n_updates)
+        if self._vhp_cache[0] != key:
+            self._vhp_cache = (key, {})
+        cache = self._vhp_cache[1]
+        if y_plane not in cache:
+            # An incoming ball's y only decreases (no spin in the model): if it never reaches a plane in
+            # front, it reaches none behind it either.
+            if any(y > y_plane and v is None for y, v in cache.items()):
+                cache[y_plane] = None
+            else:
+                cr = self.estimator.predict_plane_crossing(y_plane, after_bounce=True)
+                cache[y_plane] = None if cr is None else VirtualHittingPoint(
+                    y_plane, cr.crossing.p_WB, cr.crossing.v_WB, cr.stamp_ns)
+        return cache[y_plane]
+
+    def _start_state(self, t0_ns: int) -> JointState | None:
+        """Where a trajectory starting at t0_ns must start: the sent trajectory's state, else the arm's."""
+        if self._traj is not None:
+            return state_at(self._traj, t0_ns)
+        if self._arm is not None:
+            _, q, qd = self._arm
+            return JointState(q.copy(), qd.copy(), np.zeros(7))
+        return None
+
+    def _send(self, t_ns: int, plan: Plan, out: list[PlannerOutput]) -> None:
+        self._seq += 1
+        traj = JointTrajectory(stamp_ns=t_ns, seq=self._seq, segments=plan.segments)
+        self._traj = traj
+        self.counters.trajectories += 1
+        out.append(traj)
+
+    def _advance_time(self, stamp_ns: int) -> None:
+        if self._latest_ns is None or stamp_ns > self._latest_ns:
+            self._latest_ns = stamp_ns
+
+    def _status(self, stamp_ns: int, reason: str) -> StatusReport:
+        hit = self.fsm.hit if self.fsm.stage in (Stage.HITTING, Stage.FINISHING) else None
+        est = self.estimator.estimate()
+        return StatusReport(
+            stamp_ns=stamp_ns,
+            stage=str(self.fsm.stage),
+            track_id=None if est is None else est.ball_id,
+            p_WH=None if hit is None else hit.vhp.p_WB.copy(),
+            hit_time_ns=None if hit is None else hit.t_hit_ns,
+            goal_bounce_xy_W=None if hit is None else np.array([hit.target.x_b, hit.target.y_b]),
+            goal_net_z_W=None if hit is None else hit.target.z_n,
+            trajectory_seq=None if self._traj is None else self._traj.seq,
+            reason=reason,
+        )
+
+
+def _as_stamp(stamp_ns: int) -> int:
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer):
+        raise TypeError(f"stamp_ns must be an integer [ns], got {type(stamp_ns).__name__}")
+    return int(stamp_ns)
+
+
+def _clip_utf8(text: str, max_bytes: int) -> str:
+    raw = text.encode()
+    if len(raw) <= max_bytes:
+        return text
+    return raw[: max_bytes - 3].decode(errors="ignore") + "..."
+
