@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -36,9 +37,7 @@ class BusConfig:
         if self.mode not in MODES:
             raise ValueError(f"bus.mode: {self.mode!r} is not one of {MODES}")
         for name in ("connect", "listen"):
-            for endpoint in getattr(self, name):
-                if not isinstance(endpoint, str) or "/" not in endpoint:
-                    raise ValueError(f"bus.{name}: {endpoint!r} is not an endpoint like 'tcp/127.0.0.1:7447'")
+            _check_endpoints(f"bus.{name}", getattr(self, name))
         if bool(self.user) != bool(self.password):
             raise ValueError("bus.user and bus.password must be given together")
         if self.connect_timeout_ms <= 0:
@@ -58,6 +57,15 @@ class BusConfig:
         if self.user:
             cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": self.user, "password": self.password}))
         return cfg
+
+
+ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
+
+
+def _check_endpoints(where: str, endpoints: tuple[str, ...]) -> None:
+    for endpoint in endpoints:
+        if not isinstance(endpoint, str) or not ENDPOINT_RE.fullmatch(endpoint):
+            raise ValueError(f"{where}: {endpoint!r} is not an endpoint like 'tcp/127.0.0.1:7447'")
 
 
 def config_from_table(cls: type, table: dict[str, Any], section: str) -> Any:
@@ -122,6 +130,11 @@ class RouterConfig:
     listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     credentials_file: str = ""  #: "user:password" per line; "" = no authentication
     acl: bool = False  #: only the planner may publish trajectories, only the driver torques
+
+    def __post_init__(self) -> None:
+        _check_endpoints("router.listen", self.listen)
+        if not self.listen:
+            raise ValueError("router.listen: the router needs at least one endpoint to listen on")
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> RouterConfig:

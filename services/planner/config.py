@@ -30,7 +30,8 @@ __all__ = ["PlannerConfig", "Q_AWAITING", "Q_PREPARATION"]
 Q_AWAITING = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
 #: Preparation posture: the racket drawn back 9 cm from the rest posture with its face turned toward the
 #: net. It is the mean hitting posture of launcher balls less a quarter second of the mean hitting joint
-#: velocity (benchmarks/planner_postures.py), so a typical stroke from here accelerates one way only.
+#: velocity (benchmarks/planner_postures.py, a 27-ball sample), so a typical stroke from here accelerates
+#: one way only.
 Q_PREPARATION = (1.06, -0.32, -0.15, 1.91, -1.68, -0.13, 0.37)
 
 

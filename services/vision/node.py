@@ -63,11 +63,11 @@ class VisionNodeConfig:
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> VisionNodeConfig:
         table = dict(table)
-        devices = table.pop("capture_devices", {})
-        config = config_from_table(cls, table, "vision")
-        if not isinstance(devices, dict):
-            raise ValueError("vision.capture_devices must be a table of camera = device")
-        return VisionNodeConfig(**{**config.__dict__, "capture_devices": {k: str(v) for k, v in devices.items()}})
+        if "capture_devices" in table:
+            if not isinstance(table["capture_devices"], dict):
+                raise ValueError("vision.capture_devices must be a table of camera = device")
+            table["capture_devices"] = {k: str(v) for k, v in table["capture_devices"].items()}
+        return config_from_table(cls, table, "vision")
 
 
 class VisionNode:

@@ -1,0 +1,66 @@
+"""Every shipped deployment file parses into the configs of every process, and a bad one is refused
+before anything starts, with the file and the key named."""
+
+from pathlib import Path
+
+import pytest
+
+from runtime.bus import BusConfig, RouterConfig
+from runtime.deployment import ConfigError, build, bus_config, load_deployment
+from runtime.up import UpConfig
+from services.planner.node import split_config
+from services.vision.node import VisionNodeConfig
+from services.wam_driver.config import DriverConfig
+from sim_bridge.node import SimBridgeConfig
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOYMENTS = ["configs/sim.toml", "configs/lab.toml", "configs/compose/sim.toml", "configs/compose/lab.toml"]
+
+
+@pytest.mark.parametrize("path", DEPLOYMENTS)
+def test_shipped_deployments_parse(path, monkeypatch):
+    monkeypatch.chdir(REPO)  # relative paths in a deployment are relative to the repository
+    doc = load_deployment(REPO / path)
+    assert isinstance(bus_config(doc), BusConfig)
+    build(doc, "router", RouterConfig.from_toml)
+    build(doc, "up", UpConfig.from_toml)
+    build(doc, "sim_bridge", SimBridgeConfig.from_toml)
+    build(doc, "wam_driver", DriverConfig.from_toml)
+    build(doc, "planner", split_config)
+    if doc.get("vision", {}).get("source", "sim") == "sim" or path.startswith("configs/lab"):
+        build(doc, "vision", VisionNodeConfig.from_toml)
+
+
+@pytest.mark.parametrize("text,message", [
+    ("[sim_bridge]\nmode = \"fast\"\n", "sim_bridge.mode: 'fast' is not one of"),
+    ("[sim_bridge]\nseeed = 1\n", r"\[sim_bridge\]: unknown key\(s\) \['seeed'\]"),
+    ("[bus]\nconnect = [\"nowhere\"]\n", "bus.connect: 'nowhere' is not an endpoint"),
+    ("[wam_driver]\nkp = [1, 2]\n", "kp"),
+    ("[simbridge]\n", r"unknown table\(s\) \['simbridge'\]"),
+    ("[vision\n", "not valid TOML"),
+])
+def test_bad_deployment_is_refused_naming_the_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message) as info:
+        doc = load_deployment(path)
+        bus_config(doc)
+        build(doc, "sim_bridge", SimBridgeConfig.from_toml)
+        build(doc, "wam_driver", DriverConfig.from_toml)
+    assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("module", ["sim_bridge", "services.wam_driver", "services.vision", "services.planner",
+                                    "runtime.router"])
+def test_a_process_with_a_bad_config_stops_before_it_starts(tmp_path, module):
+    import subprocess
+    import sys
+
+    path = tmp_path / "bad.toml"
+    path.write_text("[sim_bridge]\nmode = \"fast\"\n[planner]\nt_e = -1\n[wam_driver]\nbackend = \"nope\"\n"
+                    "[router]\nlisten = [\"nowhere\"]\n[vision]\nsource = \"x\"\n")
+    proc = subprocess.run([sys.executable, "-m", module, "--config", str(path)], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert str(path) in proc.stderr
+    assert "ready" not in proc.stdout + proc.stderr
