@@ -27,6 +27,7 @@ from runtime.bus import BusConfig, open_session
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
 from runtime.inprocess import BallRecord, InProcessStack
 from runtime.report import summarize, write_results
+from runtime.service import query_counters
 from runtime.up import SERVICES, Stack
 
 
@@ -171,11 +172,25 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                 break
             time.sleep(0.05)
         wall = time.monotonic() - wall0
+        counters = {}
+        for name in ("sim_bridge", "wam_driver", "vision", "planner"):
+            try:
+                counters[name] = query_counters(session, name)
+            except TimeoutError:
+                counters[name] = {}
         with collector.lock:
             sim_s = (collector.sim_ns - sim0) / 1e9
             records = [collector.records[b] for b in collector.decided]
+            ticks = counters["sim_bridge"].get("tt_sim_wam_state_out", 0)
+            missed = counters["sim_bridge"].get("realtime_ticks_without_new_torque", 0)
             extra_meta = {"sim_time_s": sim_s, "wall_time_s": wall, "real_time_factor": sim_s / wall,
-                          "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started}
+                          "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started,
+                          "counters": counters,
+                          "realtime": {"ticks": ticks, "ticks_without_new_torque": missed,
+                                       "late_ticks": counters["sim_bridge"].get("realtime_ticks_late", 0),
+                                       "driver_stale_state_recoveries":
+                                           counters["wam_driver"].get("stale_state_recoveries", 0)}
+                          if args.mode == "realtime" else None}
             stroke = (list(collector.stroke), list(collector.stages))
         for sub in subs:
             sub.undeclare()

@@ -253,13 +253,19 @@ class SimBridge:
         renderer = CameraRenderer(self.world.model, self.world.config.cameras)
         try:
             while (snapshot := self._snapshots.get()) is not None:
+                if self.config.mode != "lockstep":
+                    # realtime: a frame rendered late is worth nothing; render the newest, drop the rest
+                    while not self._snapshots.empty():
+                        newer = self._snapshots.get()
+                        if newer is None:
+                            return
+                        snapshot = newer
+                        self.service.count("realtime_frames_dropped")
                 for frame in renderer.render(snapshot):
                     h, w, _ = frame.image.shape
                     self._pub_frame[frame.camera].put(CameraFrame(
                         stamp_ns=frame.stamp_ns, camera=frame.camera, seq=frame.seq, width=w, height=h,
                         encoding="rgb8", data=frame.image.tobytes()))
-                if self.config.mode != "lockstep" and self._snapshots.qsize() > 2:
-                    self.service.count("realtime_frames_behind")
         except Exception as exc:  # a dead render thread must be loud, not a silent stop of the frames
             self.service.log.exception("render thread failed", extra={"fields": {"error": repr(exc)}})
             self.service.count("render_errors")
