@@ -16,6 +16,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -189,3 +190,48 @@ def query_counters(session: zenoh.Session, service: str, timeout_s: float = 2.0)
             msg = decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
             return dict(msg.counters)
     raise TimeoutError(f"no reply from service {service!r} within {timeout_s} s")
+
+
+def run_node(name: str, description: str, argv: list[str] | None,
+             make_config: Callable[[dict[str, Any]], Any],
+             make_node: Callable[[Any, Service, bool], Any],
+             errors: tuple[type[BaseException], ...] = (RuntimeError,)) -> int:
+    """The entry point every service shares: flags, the deployment file (a bad one stops the process
+    before anything starts, exit 2), the bus session, signal handling, `node.run()`, a clean close.
+    An expected failure (`errors`) is logged and exits 1."""
+    import argparse
+
+    from runtime.bus import add_bus_arguments, bus_from_arguments
+    from runtime.deployment import (
+        DEFAULT_CONFIG,
+        ConfigError,
+        add_run_mode_argument,
+        bus_config,
+        is_lockstep,
+        load_deployment,
+    )
+
+    parser = argparse.ArgumentParser(prog=f"python -m {name}", description=description)
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
+    add_bus_arguments(parser)
+    add_run_mode_argument(parser)
+    args = parser.parse_args(argv)
+    service_name = name.rsplit(".", 1)[-1]
+    try:
+        doc = load_deployment(args.config)
+        bus = bus_from_arguments(bus_config(doc), args)
+        config = make_config(doc)
+        lockstep = is_lockstep(doc, args.run_mode)
+    except ConfigError as exc:
+        print(f"{service_name}: {exc}", file=sys.stderr)
+        return 2
+    service = Service(service_name, bus)
+    service.install_signal_handlers()
+    try:
+        make_node(config, service, lockstep).run()
+    except errors as exc:
+        service.log.error(str(exc))
+        return 1
+    finally:
+        service.close()
+    return 0

@@ -13,31 +13,19 @@ used (at rest, after its hold), since the first trajectory must splice onto what
 
 from __future__ import annotations
 
-import argparse
 import queue
-import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from interfaces import keys
 from interfaces.messages import BallObservation, Clock, JointTrajectory, WamState
-from runtime.bus import add_bus_arguments, bus_from_arguments
-from runtime.deployment import (
-    DEFAULT_CONFIG,
-    ConfigError,
-    add_run_mode_argument,
-    build,
-    bus_config,
-    is_lockstep,
-    load_deployment,
-)
-from runtime.service import Service
+from runtime.deployment import build
+from runtime.service import Service, run_node
 from services.arm_model import DEFAULT_WAM_MJCF, load_arm_model
 from services.planner.config import PlannerConfig
 from services.planner.core import PlannerCore
@@ -147,23 +135,7 @@ class PlannerNode:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.planner", description=__doc__)
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
-    add_bus_arguments(parser)
-    add_run_mode_argument(parser)
-    args = parser.parse_args(argv)
-    try:
-        doc = load_deployment(args.config)
-        bus = bus_from_arguments(bus_config(doc), args)
-        node_config, config = build(doc, "planner", split_config)
-        lockstep = is_lockstep(doc, args.run_mode)
-    except ConfigError as exc:
-        print(f"planner: {exc}", file=sys.stderr)
-        return 2
-    service = Service("planner", bus)
-    service.install_signal_handlers()
-    try:
-        PlannerNode(node_config, config, service, lockstep).run()
-    finally:
-        service.close()
-    return 0
+    def make_node(configs: tuple[PlannerNodeConfig, PlannerConfig], service: Service, lockstep: bool) -> PlannerNode:
+        return PlannerNode(*configs, service, lockstep)
+
+    return run_node("services.planner", __doc__, argv, lambda doc: build(doc, "planner", split_config), make_node)

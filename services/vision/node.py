@@ -9,9 +9,7 @@ the cameras it has after `frame_set_timeout_ms`.
 
 from __future__ import annotations
 
-import argparse
 import queue
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -20,17 +18,9 @@ from typing import Any
 
 from interfaces import keys
 from interfaces.messages import CameraCalibration
-from runtime.bus import add_bus_arguments, bus_from_arguments, config_from_table
-from runtime.deployment import (
-    DEFAULT_CONFIG,
-    ConfigError,
-    add_run_mode_argument,
-    build,
-    bus_config,
-    is_lockstep,
-    load_deployment,
-)
-from runtime.service import Service
+from runtime.bus import config_from_table
+from runtime.deployment import build
+from runtime.service import Service, run_node
 from services.vision.calibration import read_calibrations
 from services.vision.core import FrameSetAssembler, VisionConfig, VisionCore, configure_opencv
 from services.vision.sources import VideoSource
@@ -79,6 +69,9 @@ class VisionNode:
         self._cal_lock = threading.Lock()
         self._pub = service.publisher(keys.VISION_BALL, block=lockstep)
         configure_opencv(1)
+
+    def run(self) -> None:
+        self.run_sim() if self.config.source == "sim" else self.run_capture()
 
     # ---- sim source --------------------------------------------------------------------------------------
     def _on_calibration(self, _key: str, msg: CameraCalibration) -> None:
@@ -163,27 +156,5 @@ class VisionNode:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.vision", description=__doc__)
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
-    add_bus_arguments(parser)
-    add_run_mode_argument(parser)
-    args = parser.parse_args(argv)
-    try:
-        doc = load_deployment(args.config)
-        bus = bus_from_arguments(bus_config(doc), args)
-        config = build(doc, "vision", VisionNodeConfig.from_toml)
-        lockstep = is_lockstep(doc, args.run_mode)
-    except ConfigError as exc:
-        print(f"vision: {exc}", file=sys.stderr)
-        return 2
-    service = Service("vision", bus)
-    service.install_signal_handlers()
-    try:
-        node = VisionNode(config, service, lockstep)
-        node.run_sim() if config.source == "sim" else node.run_capture()
-    except RuntimeError as exc:
-        service.log.error(str(exc))
-        return 1
-    finally:
-        service.close()
-    return 0
+    return run_node("services.vision", __doc__, argv, lambda doc: build(doc, "vision", VisionNodeConfig.from_toml),
+                    VisionNode)

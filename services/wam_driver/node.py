@@ -10,26 +10,14 @@ lockstep a tick that names a trajectory the driver does not hold yet waits for i
 
 from __future__ import annotations
 
-import argparse
 import queue
-import sys
 import threading
 import time
-from pathlib import Path
 
 from interfaces import keys
 from interfaces.messages import JointTrajectory
-from runtime.bus import add_bus_arguments, bus_from_arguments
-from runtime.deployment import (
-    DEFAULT_CONFIG,
-    ConfigError,
-    add_run_mode_argument,
-    build,
-    bus_config,
-    is_lockstep,
-    load_deployment,
-)
-from runtime.service import Service
+from runtime.deployment import build
+from runtime.service import Service, run_node
 from services.wam_driver.backends import BackendError, create_backend
 from services.wam_driver.config import DriverConfig
 from services.wam_driver.core import DriverCore
@@ -121,26 +109,5 @@ class DriverNode:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.wam_driver", description=__doc__)
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
-    add_bus_arguments(parser)
-    add_run_mode_argument(parser)
-    args = parser.parse_args(argv)
-    try:
-        doc = load_deployment(args.config)
-        bus = bus_from_arguments(bus_config(doc), args)
-        config = build(doc, "wam_driver", DriverConfig.from_toml)
-        lockstep = is_lockstep(doc, args.run_mode)
-    except ConfigError as exc:
-        print(f"wam_driver: {exc}", file=sys.stderr)
-        return 2
-    service = Service("wam_driver", bus)
-    service.install_signal_handlers()
-    try:
-        DriverNode(config, service, lockstep).run()
-    except BackendError as exc:
-        service.log.error(str(exc))
-        return 1
-    finally:
-        service.close()
-    return 0
+    return run_node("services.wam_driver", __doc__, argv,
+                    lambda doc: build(doc, "wam_driver", DriverConfig.from_toml), DriverNode, errors=(BackendError,))
