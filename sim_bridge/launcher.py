@@ -80,7 +80,7 @@ class Launcher:
         for pair in list(spec.pairs):
             spec.delete(pair)
         self._model = spec.compile()
-        set_magnus(self._model, magnus)
+        set_ball_aerodynamics(self._model, magnus)
         self._data = mujoco.MjData(self._model)
         self._dt = self._model.opt.timestep
         self._nstate = mujoco.mj_stateSize(self._model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -188,15 +188,22 @@ def _drag_free_launch(p0: np.ndarray, goal: np.ndarray, g: float = 9.81) -> tupl
     return v, t_b
 
 
-def set_magnus(model: mujoco.MjModel, on: bool, coefficient: float = 0.067) -> None:
-    """Switch the ball's Magnus lift on or off in MuJoCo's ellipsoid fluid model.
+def set_ball_aerodynamics(model: mujoco.MjModel, magnus: bool, coefficient: float = 0.067) -> None:
+    """The ball's air forces: drag from the scene, Magnus lift on or off, and no added-mass terms.
 
-    MuJoCo's Magnus force is C_M rho V (w x v) with V the ball's volume; C_M = 0.067 reproduces the RL
-    group's lumped a = 0.001 (w x v) (shared/reference/table_tennis.md, 3.1). geom_fluid[5] is the
-    Magnus coefficient (layout: flag, blunt, slender, angular, Kutta, Magnus, ...).
+    Magnus: MuJoCo's Magnus force is C_M rho V (w x v) with V the ball's volume; C_M = 0.067 reproduces
+    the RL group's lumped a = 0.001 (w x v) (shared/reference/table_tennis.md, 3.1). geom_fluid[5] is the
+    Magnus coefficient (layout: flag, blunt, slender, angular, Kutta, Magnus, virtual mass (3), virtual
+    inertia (3)).
+
+    Added mass: the ellipsoid model also applies the body-frame added-mass coupling -w x (m_a v), which
+    for a spinning sphere is a spurious lift of about 3 m/s^2 at 80 rad/s and 5 m/s, opposite to real
+    Magnus lift (a ball that bounced with topspin was pushed up). A sphere's added mass (rho V / 2, 0.7 %
+    of the ball's mass) has no such force in reality, so the virtual mass and inertia are zeroed.
     """
     gid = model.geom("ball").id
-    model.geom_fluid[gid, 5] = coefficient if on else 0.0
+    model.geom_fluid[gid, 5] = coefficient if magnus else 0.0
+    model.geom_fluid[gid, 6:12] = 0.0
 
 
 def _vector(record: dict, key: str, where: str) -> tuple[float, float, float]:

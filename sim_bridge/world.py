@@ -14,7 +14,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sim_bridge.launcher import Aim, BallState, Launcher, LauncherConfig, set_magnus
+from sim_bridge.launcher import Aim, BallState, Launcher, LauncherConfig, set_ball_aerodynamics
 from sim_bridge.referee import Outcome, Referee
 
 DEFAULT_SCENE = Path(__file__).resolve().parent / "models" / "barrett_wam" / "scene.xml"
@@ -145,7 +145,7 @@ class SimWorld:
             raise ValueError(f"control period {config.control_period_ns} ns is not a multiple of the physics "
                              f"step {self._physics_step_ns} ns")
         self._substeps = config.control_period_ns // self._physics_step_ns
-        set_magnus(m, config.magnus)
+        set_ball_aerodynamics(m, config.magnus)
         m.body("launcher").pos[:] = config.launcher.p_mouth_W
         self._arm_qpos = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
         self._arm_dof = np.array([m.joint(j).dofadr[0] for j in ARM_JOINTS])

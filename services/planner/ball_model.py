@@ -12,9 +12,18 @@ Model:
 
 - flight: ``a = -g e_z - k_D |v| v + k_M (w x v)`` with ``k_D = rho C_D A / (2 m)`` [1/m] and an
   optional lumped Magnus term (``k_M`` [-], spin ``w`` [rad/s] constant during the flight);
-- table: when the centre reaches ``z = r`` over the table with ``v_z < 0``, the RL "no-spin" contact
-  ``v_x <- c_x v_x, v_y <- c_y v_y, v_z <- -e_n v_z`` (reference/table_tennis.md 2.2) at the contact
-  instant, found inside the integration step by Newton on the sub-step length (to ~1e-12 m);
+- table: when the centre reaches ``z = r`` over the table with ``v_z < 0``, a velocity reset at the
+  contact instant, found inside the integration step by Newton on the sub-step length (to ~1e-12 m).
+  Two laws (reference/table_tennis.md 2.2):
+
+  - fixed multipliers, the RL "no-spin" contact (``table_friction = 0``, the default):
+    ``v_x <- c_x v_x, v_y <- c_y v_y, v_z <- -e_n v_z``;
+  - Coulomb friction for a ball without spin (``table_friction = mu > 0``, the RL "spin mode" with
+    w = 0): ``v_T <- k v_T, v_z <- -e_n v_z`` with ``k = max(1 - mu (1 + e_n) |v_z| / |v_T|, k_roll)``:
+    the ball slides for the whole contact (shallow balls), or stops sliding and rolls (steep ones). For
+    a thin shell the rolling limit is 0.6; ``k_roll = table_rolling_ratio - table_rolling_slope |v_z|``
+    lets a fit follow a soft contact's compression (benchmarks/planner_bounce_fit.py). Spin after the
+    bounce is not tracked (it only matters with Magnus);
 - the net and the floor are not obstacles in the flight: the net is reported (crossing height), the
   floor only ends predictions.
 
@@ -77,6 +86,10 @@ class BallModelParams:
     table_restitution: float = 0.88  # e_n [-]: v_z <- -e_n v_z at a table contact
     table_tangential_x: float = 0.7  # [-]: v_x <- c_x v_x at a table contact
     table_tangential_y: float = 0.7  # [-]: v_y <- c_y v_y at a table contact
+    # Friction bounce, used instead of the two multipliers above when table_friction > 0:
+    table_friction: float = 0.0  # mu [-]: v_T <- max(1 - mu (1 + e_n) |v_z| / |v_T|, k_roll) v_T
+    table_rolling_ratio: float = 0.6  # k_roll at |v_z| = 0 [-]; 0.6 = rolling limit of a thin shell
+    table_rolling_slope: float = 0.0  # [s/m]: k_roll = table_rolling_ratio - table_rolling_slope |v_z|
     table_length: float = 2.74  # along y_W [m]
     table_width: float = 1.525  # along x_W [m]
     net_height: float = 0.1525  # net top above the playing surface [m]
@@ -91,7 +104,9 @@ class BallModelParams:
                 raise ValueError(f"BallModelParams.{name} must be > 0, got {getattr(self, name)}")
         if self.drag_coeff < 0.0:
             raise ValueError("BallModelParams.drag_coeff must be >= 0")
-        for name in ("table_restitution", "table_tangential_x", "table_tangential_y"):
+        if self.table_friction < 0.0 or self.table_rolling_slope < 0.0:
+            raise ValueError("BallModelParams.table_friction and table_rolling_slope must be >= 0")
+        for name in ("table_restitution", "table_tangential_x", "table_tangential_y", "table_rolling_ratio"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"BallModelParams.{name} must be in [0, 1]")
 
@@ -191,6 +206,9 @@ class _Flight:
         self.cx = params.table_tangential_x
         self.cy = params.table_tangential_y
         self.en = params.table_restitution
+        self.mu1e = params.table_friction * (1.0 + params.table_restitution)  # mu (1 + e_n)
+        self.kr0 = params.table_rolling_ratio
+        self.kr1 = params.table_rolling_slope
         if spin_W is None or params.magnus_coeff == 0.0:
             self.mag = False
             self.mw = (0.0, 0.0, 0.0)
@@ -236,7 +254,34 @@ class _Flight:
         return abs(s[0]) <= self.hx and abs(s[1]) <= self.hy
 
     def bounce(self, s: _State) -> _State:
-        return (s[0], s[1], s[2], self.cx * s[3], self.cy * s[4], -self.en * s[5])
+        if self.mu1e == 0.0:
+            return (s[0], s[1], s[2], self.cx * s[3], self.cy * s[4], -self.en * s[5])
+        k = self.tangential_ratio(s[3], s[4], s[5])[0]
+        return (s[0], s[1], s[2], k * s[3], k * s[4], -self.en * s[5])
+
+    def tangential_ratio(self, vx: float, vy: float, vz: float) -> tuple[float, float, float, float]:
+        """Friction law: the ratio k and its derivatives dk/dv_x, dk/dv_y, dk/dv_z (v_z < 0 at contact)."""
+        vt = math.sqrt(vx * vx + vy * vy)
+        az = abs(vz)
+        k_roll = self.kr0 - self.kr1 * az
+        if vt > 1e-9:
+            k_slide = 1.0 - self.mu1e * az / vt
+            if k_slide >= k_roll:
+                c = self.mu1e * az / (vt * vt * vt)
+                return k_slide, c * vx, c * vy, self.mu1e / vt * (1.0 if vz < 0.0 else -1.0)
+        return max(k_roll, 0.0), 0.0, 0.0, (self.kr1 if vz < 0.0 else -self.kr1) if k_roll > 0.0 else 0.0
+
+    def reset_jac(self, s_in: _State) -> np.ndarray:
+        """d s_out / d s_in (6x6) of the contact's velocity reset at a fixed contact state."""
+        if self.mu1e == 0.0:
+            return np.diag([1.0, 1.0, 1.0, self.cx, self.cy, -self.en])
+        vx, vy, vz = s_in[3], s_in[4], s_in[5]
+        k, kx, ky, kz = self.tangential_ratio(vx, vy, vz)
+        DR = np.eye(6)
+        DR[3, 3:6] = (k + vx * kx, vx * ky, vx * kz)
+        DR[4, 3:6] = (vy * kx, k + vy * ky, vy * kz)
+        DR[5, 5] = -self.en
+        return DR
 
     # -- stepping with the contact ---------------------------------------------------------------
     def plane_time(self, s: _State, s1: _State, h: float, idx: int, level: float, with_contact: bool) -> float:
@@ -311,10 +356,11 @@ class _Flight:
     def saltation(self, s_in: _State, s_out: _State) -> np.ndarray:
         """Jacobian of the contact map including the dependence of the contact instant on the state.
 
-        Xi = DR + (f+ - DR f-) grad(g)^T / (grad(g)^T f-) with guard g = z - r, reset DR =
-        diag(1, 1, 1, c_x, c_y, -e_n), f = (v, a(v)) before (-) and after (+) the contact.
+        Xi = DR + (f+ - DR f-) grad(g)^T / (grad(g)^T f-) with guard g = z - r, reset Jacobian
+        DR = d s_out / d s_in (diag(1, 1, 1, c_x, c_y, -e_n) for the fixed multipliers), f = (v, a(v))
+        before (-) and after (+) the contact.
         """
-        DR = np.diag([1.0, 1.0, 1.0, self.cx, self.cy, -self.en])
+        DR = self.reset_jac(s_in)
         f_minus = np.array([*s_in[3:6], *self.acc(*s_in[3:6])])
         f_plus = np.array([*s_out[3:6], *self.acc(*s_out[3:6])])
         Xi = DR.copy()
@@ -327,7 +373,7 @@ class _Flight:
         if c is None:
             return s1, self.rk4_jac(s, h)[1], None
         if c.tau == 0.0:  # already touching: the reset is applied at once, no timing sensitivity
-            DR = np.diag([1.0, 1.0, 1.0, self.cx, self.cy, -self.en])
+            DR = self.reset_jac(c.s_in)
             s1, M2 = self.rk4_jac(c.s_out, h)
             return s1, M2 @ DR, c
         _, M1 = self.rk4_jac(s, c.tau)
@@ -381,9 +427,20 @@ def acceleration_jacobian(
 
 
 def bounce_velocity(v_WB: ArrayLike, params: BallModelParams = _DEFAULT) -> np.ndarray:
-    """Velocity [m/s] just after a table contact, given the one just before (RL no-spin model)."""
+    """Velocity [m/s] just after a table contact, given the one just before, shape (..., 3).
+
+    The fixed multipliers (RL no-spin model), or the friction law when params.table_friction > 0.
+    """
     v = np.asarray(v_WB, dtype=float)
-    return v * np.array([params.table_tangential_x, params.table_tangential_y, -params.table_restitution])
+    if params.table_friction == 0.0:
+        return v * np.array([params.table_tangential_x, params.table_tangential_y, -params.table_restitution])
+    fl = _Flight(params, None)
+    flat = v.reshape(-1, 3)
+    out = np.empty_like(flat)
+    for i, (vx, vy, vz) in enumerate(flat):
+        k = fl.tangential_ratio(float(vx), float(vy), float(vz))[0]
+        out[i] = (k * vx, k * vy, -fl.en * vz)
+    return out.reshape(v.shape)
 
 
 def propagate(

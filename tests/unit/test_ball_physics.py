@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_bridge.launcher import set_magnus
+from sim_bridge.launcher import set_ball_aerodynamics
 from sim_bridge.world import DEFAULT_SCENE
 
 R = 0.02  # ball radius [m]
@@ -16,6 +16,7 @@ class Ball:
 
     def __init__(self) -> None:
         self.m = mujoco.MjModel.from_xml_path(str(DEFAULT_SCENE))
+        set_ball_aerodynamics(self.m, magnus=False)  # as SimWorld does
         self.d = mujoco.MjData(self.m)
         j = self.m.joint("ball_free")
         self.qa, self.va = j.qposadr[0], j.dofadr[0]
@@ -137,7 +138,7 @@ def test_table_bounce_reduces_tangential_speed_like_the_reference(ball):
 
 def test_magnus_switch_bends_a_spinning_ball(ball):
     def landing_y(magnus: bool) -> float:
-        set_magnus(ball.m, magnus)
+        set_ball_aerodynamics(ball.m, magnus)
         ball.place([0, 1.5, 0.5], [0, -5.0, 1.0], w=(300.0, 0, 0))  # topspin for a ball flying to -y
         while ball.p[2] > 0.1:
             ball.step()
@@ -145,3 +146,11 @@ def test_magnus_switch_bends_a_spinning_ball(ball):
 
     plain, spun = landing_y(False), landing_y(True)
     assert spun > plain + 0.05  # topspin pushes the ball down: it lands shorter (larger y)
+
+
+def test_a_spinning_ball_without_magnus_gets_no_lift(ball):
+    """MuJoCo's added-mass coupling would lift a spinning ball; the world switches it off."""
+    ball.place([0, 3.0, 2.0], [0, -5.0, 0], w=(80.0, 0, 0))
+    a = ball.d.qacc[ball.va:ball.va + 3]
+    assert abs(a[2] + 9.81) < 1e-9
+    assert abs(a[0]) < 1e-12
