@@ -94,12 +94,15 @@ def test_sim_bridge_killed_gives_a_fault_within_20_ms_and_no_torque_after(tmp_pa
         t_kill = time.monotonic()
         time.sleep(1.0)
         with rec.lock:
-            last_arm = rec.arm[-1][0]
-            faults = [(t, m) for t, m in rec.statuses if m.state == "fault"]
-            torques_after = [t for t, _ in rec.torques if t > t_kill]
+            last_arm, last_state = rec.arm[-1]
+            faults = [(t, m) for t, m in rec.statuses if m.state == "fault" and t > last_arm]
+            torques = list(rec.torques)
         assert faults, "no fault status"
         assert faults[0][0] - last_arm < 0.020 + 0.005  # 20 ms, plus the status's own transport
-        assert torques_after == []
+        # The answer to the last state may still be in flight at the kill; nothing after it is sent:
+        assert all(m.seq <= last_state.seq for _, m in torques)
+        assert [t for t, _ in torques if t > faults[0][0] + 0.005] == []
+        assert t_kill - last_arm < 0.1
         assert "state" in faults[0][1].reason.lower()
     finally:
         s.close()
