@@ -193,12 +193,14 @@ def query_counters(session: zenoh.Session, service: str, timeout_s: float = 2.0)
 
 
 def run_node(name: str, description: str, argv: list[str] | None,
-             make_config: Callable[[dict[str, Any]], Any],
+             make_config: Callable[..., Any],
              make_node: Callable[[Any, Service, bool], Any],
-             errors: tuple[type[BaseException], ...] = (RuntimeError,)) -> int:
+             errors: tuple[type[BaseException], ...] = (RuntimeError,),
+             add_arguments: Callable[[Any], None] | None = None) -> int:
     """The entry point every service shares: flags, the deployment file (a bad one stops the process
     before anything starts, exit 2), the bus session, signal handling, `node.run()`, a clean close.
-    An expected failure (`errors`) is logged and exits 1."""
+    An expected failure (`errors`) is logged and exits 1. `add_arguments(parser)` adds a node's own
+    flags; `make_config(doc)` (or `make_config(doc, args)` when it has any) builds its config."""
     import argparse
 
     from runtime.bus import add_bus_arguments, bus_from_arguments
@@ -215,12 +217,14 @@ def run_node(name: str, description: str, argv: list[str] | None,
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     add_bus_arguments(parser)
     add_run_mode_argument(parser)
+    if add_arguments is not None:
+        add_arguments(parser)
     args = parser.parse_args(argv)
     service_name = name.rsplit(".", 1)[-1]
     try:
         doc = load_deployment(args.config)
         bus = bus_from_arguments(bus_config(doc), args)
-        config = make_config(doc)
+        config = make_config(doc, args) if add_arguments is not None else make_config(doc)
         lockstep = is_lockstep(doc, args.run_mode)
     except ConfigError as exc:
         print(f"{service_name}: {exc}", file=sys.stderr)

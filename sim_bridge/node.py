@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import queue
-import sys
 import threading
 import time
 from collections import deque
@@ -42,9 +41,9 @@ from interfaces.messages import (
     PlannerStatus,
     ServeCommand,
 )
-from runtime.bus import add_bus_arguments, bus_from_arguments, config_from_table
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
-from runtime.service import Service
+from runtime.bus import config_from_table
+from runtime.deployment import build
+from runtime.service import Service, run_node
 
 if TYPE_CHECKING:
     from sim_bridge.world import FrameSnapshot
@@ -347,35 +346,22 @@ class SimBridge:
                     self._trajectory_seq = seq
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sim_bridge", description="The simulated world on the bus.")
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
-                        help="deployment TOML (default configs/sim.toml)")
-    parser.add_argument("--run-mode", choices=MODES, help="override sim_bridge.mode (realtime or lockstep)")
+def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="override sim_bridge.seed")
     parser.add_argument("--duration", type=float, help="override sim_bridge.duration_s [s]")
     parser.add_argument("--serves", help="override sim_bridge.serves_file (docs/serves.md)")
-    add_bus_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        doc = load_deployment(args.config)
-        bus = bus_from_arguments(bus_config(doc), args)
-        table = dict(doc.get("sim_bridge", {}))
-        for key, value in (("mode", args.run_mode), ("seed", args.seed), ("duration_s", args.duration),
-                           ("serves_file", args.serves)):
-            if value is not None:
-                table[key] = value
-        config = build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
-    except ConfigError as exc:
-        print(f"sim_bridge: {exc}", file=sys.stderr)
-        return 2
-    service = Service("sim_bridge", bus)
-    service.install_signal_handlers()
-    try:
-        SimBridge(config, service).run()
-    except AnswerTimeoutError as exc:
-        service.log.error(str(exc))
-        return 1
-    finally:
-        service.close()
-    return 0
+
+
+def _config(doc: dict[str, Any], args: argparse.Namespace) -> SimBridgeConfig:
+    table = dict(doc.get("sim_bridge", {}))
+    for key, value in (("mode", args.run_mode), ("seed", args.seed), ("duration_s", args.duration),
+                       ("serves_file", args.serves)):
+        if value is not None:
+            table[key] = value
+    return build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node("sim_bridge", "The simulated world on the bus.", argv, _config,
+                    lambda config, service, _lockstep: SimBridge(config, service), errors=(AnswerTimeoutError,),
+                    add_arguments=_arguments)
