@@ -110,7 +110,6 @@ class InProcessStack:
         self._noise = np.random.default_rng([self.sim.seed, 2009])
         self._pending: deque[Any] = deque()  # frame snapshots waiting for t_f + L
         self._desired: deque[tuple[int, np.ndarray]] = deque(maxlen=2000)  # (t_k, driver's q_desired)
-        self._ball_qpos = self.world._ball_qpos
         self.records: dict[int, BallRecord] = {}
         self.stats = RunStats()
         self.noise_std_m = noise_std_m
@@ -167,7 +166,7 @@ class InProcessStack:
             self.stats.vision_ms.append(1e3 * (time.perf_counter() - started))
             p = None if obs is None else obs.p_WB
         else:
-            p_true = snapshot.qpos[self._ball_qpos:self._ball_qpos + 3]
+            p_true = snapshot.p_WB
             seen = SEEN_REGION_Y[0] < p_true[1] < SEEN_REGION_Y[1]
             p = p_true + self._noise.normal(0.0, self.noise_std_m, 3) if seen else None
         desired = [q for t, q in self._desired if t <= t_f]

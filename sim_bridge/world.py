@@ -100,6 +100,7 @@ class FrameSnapshot:
     seq: int  #: frame number, the same for all cameras of one frame set
     stamp_ns: int  #: capture time
     qpos: np.ndarray
+    p_WB: np.ndarray  #: the ball's centre at the capture time [m], W (ground truth)
 
 
 @dataclass(frozen=True)
@@ -258,7 +259,9 @@ class SimWorld:
                 self._collect_at_ns = None
                 self._park_ball()
             if self.config.render and self.time_ns >= self._frame_time_ns(self._next_frame):
-                snapshot = FrameSnapshot(self._next_frame, self.time_ns, self.data.qpos.copy())
+                qpos = self.data.qpos.copy()
+                snapshot = FrameSnapshot(self._next_frame, self.time_ns, qpos,
+                                         qpos[self._ball_qpos:self._ball_qpos + 3].copy())
                 self._next_frame += 1
                 if self.config.defer_rendering:
                     snapshots.append(snapshot)
