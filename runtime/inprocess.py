@@ -109,6 +109,7 @@ class InProcessStack:
             self.renderer = CameraRenderer(self.world.model, self.world.config.cameras)
         self._noise = np.random.default_rng([self.sim.seed, 2009])
         self._pending: deque[Any] = deque()  # frame snapshots waiting for t_f + L
+        self._commands: deque[np.ndarray | None] = deque()  # driver torques not yet applied
         self._desired: deque[tuple[int, np.ndarray]] = deque(maxlen=2000)  # (t_k, driver's q_desired)
         self.records: dict[int, BallRecord] = {}
         self.stats = RunStats()
@@ -142,7 +143,10 @@ class InProcessStack:
         self.stats.driver_us.append(1e6 * (time.perf_counter() - started))
         if command.q_desired is not None:
             self._desired.append((t_k, np.asarray(command.q_desired)))
-        result = w.step(command.tau)
+        # the command of tick k acts from tick k + torque_delay_ticks, as sim_bridge applies it in lockstep
+        self._commands.append(command.tau)
+        delayed = self._commands.popleft() if len(self._commands) > self.sim.torque_delay_ticks else None
+        result = w.step(delayed)
         self.stats.ticks += 1
         self._pending.extend(result.snapshots)
         ball = w.ball_truth()

@@ -3,7 +3,8 @@
 Every control tick k at sim time t_k it publishes the clock and the arm state (seq k), then applies a
 torque and steps: in **realtime** the latest torque received (zero before the first), paced to the wall
 clock, with the arm's brakes on before the first torque and when torques stop for 50 ms; in **lockstep**
-exactly the JointTorque that answers tick k, waiting for it. Frames rendered during
+exactly the JointTorque that answers tick k - torque_delay_ticks (default 1: the command transport delay
+that realtime has too), waiting for it. Frames rendered during
 the step go out as CameraFrames; referee outcomes, ball truth every tick, calibrations at start and at
 1 Hz of sim time.
 
@@ -72,6 +73,10 @@ class SimBridgeConfig:
     decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
     answer_timeout_s: float = 10.0  #: lockstep: wall time to wait for an answer before giving up
     startup_timeout_s: float = 120.0  #: lockstep: wall time for the participants to join the bus
+    #: Lockstep: tick k applies the driver's answer to tick k - this (the command transport delay that
+    #: realtime has by nature). With 1 the driver computes tick k while the world steps it, instead of the
+    #: world waiting for every answer: the run is faster and matches realtime's timing.
+    torque_delay_ticks: int = 1
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -82,6 +87,8 @@ class SimBridgeConfig:
         for name in ("serve_period_s", "duration_s", "decision_latency_ms", "first_serve_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"sim_bridge.{name} must not be negative")
+        if not 0 <= self.torque_delay_ticks <= 10:
+            raise ValueError("sim_bridge.torque_delay_ticks must be between 0 and 10")
         if self.answer_timeout_s <= 0 or self.balls < 0:
             raise ValueError("sim_bridge.answer_timeout_s must be positive and balls not negative")
         if self.serves_file and not Path(self.serves_file).is_file():
@@ -196,7 +203,8 @@ class SimBridge:
             self._pub_state.put(ArmState(stamp_ns=t_k, seq=self.ticks, q=arm.q, qd=arm.qd, tau_applied=arm.tau,
                                          trajectory_seq=self._trajectory_seq if lockstep else None))
             if lockstep and "wam_driver" in cfg.wait_for:
-                tau = self._wait_for_torque(self.ticks)
+                answered = self.ticks - cfg.torque_delay_ticks
+                tau = self._wait_for_torque(answered) if answered >= 0 else None  # brakes until the first
             else:
                 tau = self._latest_torque(t_k)
             result = self.world.step(tau)
@@ -326,8 +334,6 @@ class SimBridge:
         self._wait(lambda: seq in self.inbox.torques, f"wam_driver for tick {seq}")
         with self.inbox.cond:
             tau = self.inbox.torques.pop(seq, None)
-            for old in [s for s in self.inbox.torques if s < seq]:
-                del self.inbox.torques[old]
         return tau
 
     def _wait_for_planner(self, t_k: int) -> None:

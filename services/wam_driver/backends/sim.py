@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -40,6 +41,9 @@ class SimBackend(Backend):
         self._cond = threading.Condition()
         self._latest: ArmState | None = None
         self._read_seq = -1
+        # Lockstep answers every tick in order (sim_bridge may publish tick k+1 before the answer to k);
+        # realtime answers the newest tick, since a stale one is of no use.
+        self._queue: deque[ArmState] = deque()
         self._current: ArmState | None = None
         self._publisher: Any = None
 
@@ -53,6 +57,8 @@ class SimBackend(Backend):
             if self._latest is not None and msg.seq <= self._latest.seq and msg.stamp_ns >= self._latest.stamp_ns:
                 return  # a duplicate or older tick
             self._latest = msg
+            if self._lockstep:
+                self._queue.append(msg)
             self._cond.notify_all()
 
     def _open(self) -> None:
@@ -73,7 +79,7 @@ class SimBackend(Backend):
         self._require("wait_for_state", "open", "active")
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._latest is None or self._latest.seq == self._read_seq:
+            while not self._queue if self._lockstep else (self._latest is None or self._latest.seq == self._read_seq):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
@@ -82,8 +88,8 @@ class SimBackend(Backend):
 
     def _read(self) -> tuple[int, np.ndarray, np.ndarray]:
         with self._cond:
-            msg = self._latest
-        assert msg is not None  # open() waited for the first state
+            msg = self._queue.popleft() if self._lockstep and self._queue else self._latest
+        assert msg is not None  # open() or wait_for_state() saw a state
         self._current = msg
         self._read_seq = msg.seq
         return msg.stamp_ns, np.asarray(msg.q), np.asarray(msg.qd)
