@@ -173,11 +173,10 @@ class InProcessStack:
             p_true = snapshot.p_WB
             seen = SEEN_REGION_Y[0] < p_true[1] < SEEN_REGION_Y[1]
             p = p_true + self._noise.normal(0.0, self.noise_std_m, 3) if seen else None
-        desired = [q for t, q in self._desired if t <= t_f]
-        if desired:
-            tick = t_f - t_f % 2_000_000
-            q = next(q for t, q in reversed(self._desired) if t <= tick)
-            self.planner.on_arm_state(tick, q, np.zeros(7))
+        # the driver's desired posture at the last tick at or before t_f, as the planner node picks it
+        state = next(((t, q) for t, q in reversed(self._desired) if t <= t_f), None)
+        if state is not None:
+            self.planner.on_arm_state(state[0], state[1], np.zeros(7))
         started = time.perf_counter()
         outputs = self.planner.on_observation(t_f, p)
         self.stats.planner_ms.append(1e3 * (time.perf_counter() - started))

@@ -135,10 +135,7 @@ def _plots(out: Path, records: list[Any], summary: dict[str, Any]) -> dict[str, 
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m] (robot's end at -1.37)")
     ax.set_title("landing points (dots) and targets (x)")
-    fig.tight_layout()
-    fig.savefig(out / "landing.png", dpi=120)
-    plt.close(fig)
-    plots["landing points and targets"] = "landing.png"
+    plots["landing points and targets"] = _save(fig, out, "landing.png")
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     classes = summary["outcomes"]
@@ -147,10 +144,7 @@ def _plots(out: Path, records: list[Any], summary: dict[str, Any]) -> dict[str, 
     ax.set_title(f"outcomes of {summary['balls']} balls: return rate {100 * summary['return_rate']:.1f} % "
                  f"(95 % Wilson {100 * lo:.1f}-{100 * hi:.1f} %)")
     ax.set_ylabel("balls")
-    fig.tight_layout()
-    fig.savefig(out / "outcomes.png", dpi=120)
-    plt.close(fig)
-    plots["outcome classes and return rate"] = "outcomes.png"
+    plots["outcome classes and return rate"] = _save(fig, out, "outcomes.png")
 
     rows = prediction_errors([r for r in records if r.outcome != "bad_serve"])
     if rows:
@@ -163,11 +157,18 @@ def _plots(out: Path, records: list[Any], summary: dict[str, Any]) -> dict[str, 
         a2.set_xlabel("time before the crossing [s]")
         a2.set_ylabel("hit time error [ms]")
         fig.suptitle("prediction of the virtual hitting point")
-        fig.tight_layout()
-        fig.savefig(out / "prediction.png", dpi=120)
-        plt.close(fig)
-        plots["prediction error against time before the hit"] = "prediction.png"
+        plots["prediction error against time before the hit"] = _save(fig, out, "prediction.png")
     return plots
+
+
+def _save(fig: Any, out: Path, name: str) -> str:
+    """Write a figure as a PNG in `out` and close it; returns the file name for report.md."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=120)
+    plt.close(fig)
+    return name
 
 
 def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
