@@ -29,6 +29,7 @@ from runtime.inprocess import BallRecord, InProcessStack
 from runtime.report import summarize, write_results
 from runtime.service import query_counters
 from runtime.up import SERVICES, Stack
+from sim_bridge.node import SimBridgeConfig
 
 
 def free_port() -> int:
@@ -132,6 +133,8 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
     sim_args = ["-e", endpoint, "--run-mode", args.mode, "--seed", str(args.seed)]
     if args.serves:
         sim_args += ["--serves", str(args.serves)]
+    if args.serve_protocol:
+        sim_args += ["--serve-protocol", args.serve_protocol]
     extra = {"router": ["-l", endpoint], "sim_bridge": sim_args}
     for name in ("wam_driver", "vision", "planner"):
         extra[name] = ["-e", endpoint, "--run-mode", args.mode]
@@ -204,7 +207,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
 
 def run_inprocess(args: argparse.Namespace) -> tuple[list[BallRecord], dict[str, Any]]:
     stack = InProcessStack(args.config, ball_source=args.ball_source, seed=args.seed,
-                           serves_file=args.serves, record_stroke=True)
+                           serves_file=args.serves, record_stroke=True, serve_protocol=args.serve_protocol)
     count = [0, 0]
 
     def progress(o):
@@ -279,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="launcher seed")
     parser.add_argument("--serves", type=Path, help="replay this serve file (docs/serves.md)")
     parser.add_argument("--ball-source", choices=("vision", "truth"), default="vision")
+    parser.add_argument("--serve-protocol", choices=("playable", "whole_court"),
+                        help="launcher draws (default: the config's sim_bridge.serve_protocol, playable): "
+                             "balls that pass the virtual plane, or bounce points over the whole forehand court")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--inprocess", action="store_true", help="all cores in one process, lockstep order")
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
@@ -292,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--inprocess runs in the lockstep order only")
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
-        load_deployment(args.config)
+        doc = load_deployment(args.config)
     except ConfigError as exc:
         print(f"tt bench: {exc}", file=sys.stderr)
         return 2
@@ -308,7 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     served = args.serves is not None
     meta.update({"command": "tt bench " + shlex.join(argv if argv is not None else sys.argv[1:]),
                  "mode": args.mode, "ball_source": args.ball_source, "seed": args.seed,
-                 "inprocess": args.inprocess, "serves_file": str(args.serves) if served else None})
+                 "inprocess": args.inprocess, "serves_file": str(args.serves) if served else None,
+                 "serve_protocol": None if served else (args.serve_protocol or doc.get("sim_bridge", {}).get(
+                     "serve_protocol", SimBridgeConfig.serve_protocol))})
     summary = summarize(records, meta)
     write_results(args.out, records, summary, stroke_plot(args.out, records, stroke))
     lo, hi = summary["return_rate_wilson95"]

@@ -14,6 +14,7 @@ run gives the same outcome for every ball of the same seed.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable
@@ -35,7 +36,7 @@ from sim_bridge.launcher import load_serve_file
 from sim_bridge.node import SimBridgeConfig
 from sim_bridge.referee import Outcome
 from sim_bridge.serving import ServeSchedule
-from sim_bridge.world import CameraConfig, CameraRenderer, SimWorld, WorldConfig
+from sim_bridge.world import CameraRenderer, SimWorld
 
 BALL_SOURCES = ("truth", "vision")
 #: Truth source: the ball counts as seen where the cameras see it (the parked ball does not).
@@ -72,7 +73,7 @@ class RunStats:
 class InProcessStack:
     def __init__(self, config_path: Any, *, ball_source: str = "vision", seed: int | None = None,
                  noise_std_m: float = 0.002, serves_file: str | None = None, balls: int = 0,
-                 record_stroke: bool = False) -> None:
+                 record_stroke: bool = False, serve_protocol: str | None = None) -> None:
         if ball_source not in BALL_SOURCES:
             raise ValueError(f"ball_source must be one of {BALL_SOURCES}, got {ball_source!r}")
         doc = load_deployment(config_path)
@@ -81,13 +82,13 @@ class InProcessStack:
             sim_table["seed"] = seed
         if serves_file:
             sim_table["serves_file"] = str(serves_file)
+        if serve_protocol:
+            sim_table["serve_protocol"] = serve_protocol
         if balls:
             sim_table["balls"] = balls
         self.sim = build({"sim_bridge": sim_table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
         self.ball_source = ball_source
-        self.world = SimWorld(WorldConfig(render=True, defer_rendering=True, magnus=self.sim.magnus,
-                                          cameras=CameraConfig(width=self.sim.camera_width,
-                                                               height=self.sim.camera_height)), seed=self.sim.seed)
+        self.world = SimWorld(dataclasses.replace(self.sim.world_config(), render=True), seed=self.sim.seed)
         self.schedule = ServeSchedule(int(self.sim.serve_period_s * 1e9), int(self.sim.first_serve_s * 1e9),
                                       self.sim.balls, load_serve_file(self.sim.serves_file)
                                       if self.sim.serves_file else None)

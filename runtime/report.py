@@ -173,10 +173,13 @@ def _save(fig: Any, out: Path, name: str) -> str:
 
 def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
     lo, hi = s["return_rate_wilson95"]
+    serves = (f"replayed from {s['serves_file']}" if s.get("serves_file")
+              else f"{s.get('serve_protocol')} launcher draws")
     lines = [f"# Benchmark: {s['balls']} balls", "",
              f"- command: `{s.get('command', '')}`",
              f"- mode {s.get('mode')}, ball source {s.get('ball_source')}, seed {s.get('seed')}, "
-             f"{'in one process' if s.get('inprocess') else 'multi-process over Zenoh'}",
+             f"{'in one process' if s.get('inprocess') else 'multi-process over Zenoh'}, serves: "
+             f"{serves}",
              f"- **return rate {100 * s['return_rate']:.1f} %** ({s['returned']}/{s['balls']}), 95 % Wilson "
              f"interval {100 * lo:.1f}-{100 * hi:.1f} % (the paper: 73 %)",
              f"- sim time {s.get('sim_time_s', 0):.1f} s in {s.get('wall_time_s', 0):.1f} s wall: real-time factor "

@@ -1,16 +1,26 @@
 """The ball launcher: seeded serves to the robot's forehand, and replay of recorded initial ball states.
 
-Protocol (DESIGN section 6, after the paper's "randomly ... to the forehand of the robot", an area of
-1.24 x 0.7 m): a bounce point is drawn uniformly on the robot's forehand half-court, x in [0, 0.7],
-y in [-1.31, -0.07], and a net-crossing height of the ball centre uniformly in [0.25, 0.40] m above the
-surface; the launch velocity from the launcher's mouth (behind the opponent's end line) is then solved so
-that the ball, flown through the simulator's own physics (drag, Magnus when enabled), crosses the net at
-that height and bounces on that point. Solving against the simulator itself, not against a model of it,
-keeps the launcher exact and independent of the planner's ball model, which is what is being tested.
+Protocol (after the paper's "served randomly ... to the forehand of the robot", "a virtual plane which the
+ball has to pass"): a bounce point is drawn uniformly on the robot's forehand half-court, x in [0, 0.7],
+y in [-1.31, -0.07] (DESIGN section 6), and a net-crossing height of the ball centre uniformly in
+[0.25, 0.40] m above the surface; the launch velocity from the launcher's mouth (behind the opponent's end
+line) is then solved so that the ball, flown through the simulator's own physics (drag, Magnus when
+enabled), crosses the net at that height and bounces on that point. Solving against the simulator itself,
+not against a model of it, keeps the launcher exact and independent of the planner's ball model, which is
+what is being tested.
+
+Protocol "playable" (the default) keeps a draw only if the ball then passes the virtual plane: after its
+one bounce, flown on with the table, it crosses y = `pass_plane_y` (-1.85 m, 0.48 m behind the robot's end
+line) inside the forehand window `pass_x`, above table height. Rejected draws are drawn again from the
+same generator, so the stream stays seeded. Why: a ball bouncing in the front 40 % of the half-court
+bounces again on the table, or drops below it, long before it comes near a robot that stands behind its
+end line (`benchmarks/planner_reach_ceiling.py`: 57 of 100 whole-court serves never come within reach), so
+the paper's plane could never be passed by them. Protocol "whole_court" keeps every draw (DESIGN's text).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -24,6 +34,7 @@ BALL_RADIUS = 0.02  # [m]
 TABLE_HALF_X, TABLE_HALF_Y, TABLE_THICKNESS = 0.7625, 1.37, 0.025  # [m]
 NET_HALF_X, NET_HEIGHT = 0.915, 0.1525  # [m]
 FLOOR_Z = -0.76  # [m]
+PROTOCOLS = ("playable", "whole_court")
 
 
 @dataclass(frozen=True)
@@ -47,8 +58,21 @@ class LauncherConfig:
     bounce_y: tuple[float, float] = (-1.31, -0.07)  #: first bounce y on the robot's court [m]
     net_height: tuple[float, float] = (0.25, 0.40)  #: ball centre height above the surface at y = 0 [m]
     spin_W: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: launch spin [rad/s] (acts only with Magnus on)
+    protocol: str = "playable"  #: "playable": keep only draws that pass the virtual plane; "whole_court": all
+    pass_plane_y: float = -1.85  #: the virtual plane the ball has to pass, y_W [m]
+    pass_x: tuple[float, float] = (0.0, 0.7)  #: ... with its centre x in this window [m] (the forehand)
+    pass_z_min: float = 0.0  #: ... and its centre at least this high above the table surface [m]
+    max_draws: int = 200  #: give up (a protocol nothing passes) after this many rejected draws in a row
     tolerance: float = 5e-4  #: aim accuracy on bounce point and net height [m]
     max_iterations: int = 12
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"launcher protocol {self.protocol!r} is not one of {PROTOCOLS}")
+        if not -TABLE_HALF_Y - 1.5 < self.pass_plane_y < -TABLE_HALF_Y:
+            raise ValueError(f"launcher pass_plane_y {self.pass_plane_y} m must lie behind the robot's end line")
+        if self.max_draws < 1:
+            raise ValueError("launcher max_draws must be at least 1")
 
 
 @dataclass(frozen=True)
@@ -60,6 +84,8 @@ class Aim:
     bounce_W: tuple[float, float]  #: achieved first bounce [m]
     net_crossing_z: float  #: achieved centre height at y = 0 [m]
     flight_time: float  #: launch to first bounce [s]
+    pass_xz: tuple[float, float] | None = None  #: where the ball passes the virtual plane, (x, z) [m]
+    rejected_before: int = 0  #: draws of the protocol rejected before this one (they do not pass the plane)
 
 
 class LaunchSolveError(RuntimeError):
@@ -78,19 +104,51 @@ class Launcher:
         # contacts a poor first guess (through the net or onto the launcher's side) stays smooth.
         spec.delete(spec.body("wam_base"))
         for pair in list(spec.pairs):
-            spec.delete(pair)
+            if pair.name != "ball_table":
+                spec.delete(pair)
+        self._table_model = spec.compile()  # the ball and the table: where the ball goes after its bounce
+        spec.delete(spec.pair("ball_table"))
         self._model = spec.compile()
-        set_ball_aerodynamics(self._model, magnus)
+        for model in (self._model, self._table_model):
+            set_ball_aerodynamics(model, magnus)
         self._data = mujoco.MjData(self._model)
-        self._dt = self._model.opt.timestep
-        self._nstate = mujoco.mj_stateSize(self._model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self._table_data = mujoco.MjData(self._table_model)
+        self.rejected = 0  #: draws rejected so far by the protocol
 
     def draw(self) -> tuple[BallState, Aim]:
         """One serve of the protocol: draw a target, solve the launch, return the initial state."""
         c = self.config
-        target = (self._rng.uniform(*c.bounce_x), self._rng.uniform(*c.bounce_y))
-        h_net = self._rng.uniform(*c.net_height)
-        return self.solve(target, h_net)
+        for rejected in range(c.max_draws):
+            target = (self._rng.uniform(*c.bounce_x), self._rng.uniform(*c.bounce_y))
+            h_net = self._rng.uniform(*c.net_height)
+            state, aim = self.solve(target, h_net)
+            pass_xz = self.plane_pass(state, aim.flight_time)
+            if c.protocol == "whole_court" or (pass_xz is not None and c.pass_x[0] <= pass_xz[0] <= c.pass_x[1]
+                                              and pass_xz[1] >= c.pass_z_min):
+                return state, dataclasses.replace(aim, pass_xz=pass_xz, rejected_before=rejected)
+            self.rejected += 1
+        raise LaunchSolveError(f"{c.max_draws} draws in a row do not pass the plane y = {c.pass_plane_y} m in "
+                               f"x {c.pass_x}, z >= {c.pass_z_min} m: the launcher protocol cannot be met")
+
+    def plane_pass(self, state: BallState, flight_time: float) -> tuple[float, float] | None:
+        """Where (x, z) [m] the ball, flown on with the table after its first bounce, crosses the virtual plane.
+
+        None when it bounces on the table a second time first, or never gets there within 1.5 s of the bounce.
+        """
+        m, d = self._table_model, self._table_data
+        traj = _rollout(m, d, np.array(state.p_WB), np.array(state.v_WB), np.array(state.w_WB), flight_time + 1.5)
+        t, x, y, z = traj.T
+        over_table = (np.abs(x) < TABLE_HALF_X) & (np.abs(y) < TABLE_HALF_Y)
+        falling = np.diff(z) < 0.0
+        bounce_steps = np.nonzero(falling[:-1] & ~falling[1:] & over_table[1:-1] & (z[1:-1] < 2 * BALL_RADIUS))[0]
+        past = np.nonzero(y <= self.config.pass_plane_y)[0]
+        if past.size == 0 or past[0] == 0:
+            return None
+        i = int(past[0])
+        if np.count_nonzero(bounce_steps + 1 < i) != 1:
+            return None
+        s = (y[i - 1] - self.config.pass_plane_y) / (y[i - 1] - y[i])
+        return float(x[i - 1] + s * (x[i] - x[i - 1])), float(z[i - 1] + s * (z[i] - z[i - 1]))
 
     def solve(self, bounce_target_W: tuple[float, float], net_height: float) -> tuple[BallState, Aim]:
         """Launch velocity so that the ball crosses y = 0 at `net_height` and touches down on the target.
@@ -138,17 +196,21 @@ class Launcher:
 
     def _fly(self, p0: np.ndarray, v0: np.ndarray, duration: float) -> np.ndarray:
         """Free flight of the ball from p0 with v0 for `duration` [s]: rows (t, x, y, z)."""
-        d = self._data
-        mujoco.mj_resetData(self._model, d)
-        d.qpos[:3] = p0
-        d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
-        d.qvel[:3] = v0
-        d.qvel[3:6] = self.config.spin_W
-        state0 = np.empty(self._nstate)
-        mujoco.mj_getState(self._model, d, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        states, _ = rollout.rollout(self._model, d, state0[None, :], nstep=int(duration / self._dt) + 1)
-        traj = np.vstack([state0[None, :4], states[0][:, :4]])
-        return traj
+        return _rollout(self._model, self._data, p0, v0, np.array(self.config.spin_W), duration)
+
+
+def _rollout(model: mujoco.MjModel, data: mujoco.MjData, p0: np.ndarray, v0: np.ndarray, w0: np.ndarray,
+             duration: float) -> np.ndarray:
+    """The ball from p0 [m] with v0 [m/s] and spin w0 [rad/s] for `duration` [s] in `model`: rows (t, x, y, z)."""
+    mujoco.mj_resetData(model, data)
+    data.qpos[:3] = p0
+    data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+    data.qvel[:3] = v0
+    data.qvel[3:6] = w0
+    state0 = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    mujoco.mj_getState(model, data, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    states, _ = rollout.rollout(model, data, state0[None, :], nstep=int(duration / model.opt.timestep) + 1)
+    return np.vstack([state0[None, :4], states[0][:, :4]])
 
 
 def _ballistic_velocity(p0: np.ndarray, p1: np.ndarray, T: float, g: float = 9.81) -> np.ndarray:

@@ -24,6 +24,7 @@ import queue
 import threading
 import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,7 +48,8 @@ from runtime.deployment import build
 from runtime.service import Service, run_node
 
 if TYPE_CHECKING:
-    from sim_bridge.world import FrameSnapshot
+    from sim_bridge.launcher import Aim, BallState, Launcher
+    from sim_bridge.world import FrameSnapshot, WorldConfig
 
 MODES = ("realtime", "lockstep")
 PARTICIPANTS = ("wam_driver", "planner")
@@ -68,6 +70,8 @@ class SimBridgeConfig:
     first_serve_s: float = 0.5  #: sim time of the first automatic serve [s]
     balls: int = 0  #: automatic serves stop after this many (0: no limit)
     serves_file: str = ""  #: automatic serves replay this file (docs/serves.md) instead of launcher draws
+    #: launcher draws: "playable" (the ball passes the virtual plane, sim_bridge/launcher.py) or "whole_court"
+    serve_protocol: str = "playable"
     duration_s: float = 0.0  #: stop after this much sim time (0: run until stopped)
     wait_for: tuple[str, ...] = ("wam_driver",)  #: lockstep: whose answers each tick waits for
     decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
@@ -93,6 +97,19 @@ class SimBridgeConfig:
             raise ValueError("sim_bridge.answer_timeout_s must be positive and balls not negative")
         if self.serves_file and not Path(self.serves_file).is_file():
             raise ValueError(f"sim_bridge.serves_file: {self.serves_file} does not exist")
+        from sim_bridge.launcher import PROTOCOLS
+
+        if self.serve_protocol not in PROTOCOLS:
+            raise ValueError(f"sim_bridge.serve_protocol: {self.serve_protocol!r} is not one of {PROTOCOLS}")
+
+    def world_config(self) -> WorldConfig:
+        """The world this deployment simulates (the node and the in-process harness build the same one)."""
+        from sim_bridge.launcher import LauncherConfig
+        from sim_bridge.world import CameraConfig, WorldConfig
+
+        return WorldConfig(render=self.render, defer_rendering=True, magnus=self.magnus,
+                           cameras=CameraConfig(width=self.camera_width, height=self.camera_height),
+                           launcher=LauncherConfig(protocol=self.serve_protocol))
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> SimBridgeConfig:
@@ -137,6 +154,28 @@ class _Inbox:
             self.serves.append(msg)
 
 
+class _NextDraw:
+    """The launcher's next serve, drawn in a worker thread while the world steps.
+
+    A playable serve takes about 0.3 s of launch solves (most draws are rejected); MuJoCo's rollout
+    releases the GIL, so drawing ahead keeps that off the tick loop. Draws are taken in the order they are
+    made, from the one seeded generator, so the serves are the same as drawing on demand.
+    """
+
+    def __init__(self, launcher: Launcher) -> None:
+        self._launcher = launcher
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="launcher")
+        self._next: Future[tuple[BallState, Aim]] = self._pool.submit(launcher.draw)
+
+    def take(self) -> tuple[BallState, Aim]:
+        drawn = self._next.result()
+        self._next = self._pool.submit(self._launcher.draw)
+        return drawn
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
 class SimBridge:
     """Runs the world on the bus. Construct, then `run()` until stopped or `duration_s` is reached."""
 
@@ -144,15 +183,14 @@ class SimBridge:
         os.environ.setdefault("MUJOCO_GL", "egl")
         from sim_bridge.launcher import load_serve_file
         from sim_bridge.serving import ServeSchedule
-        from sim_bridge.world import CameraConfig, SimWorld, WorldConfig
+        from sim_bridge.world import SimWorld
 
         self.config = config
         self.service = service
-        self.world = SimWorld(WorldConfig(render=config.render, defer_rendering=True, magnus=config.magnus,
-                                          cameras=CameraConfig(width=config.camera_width,
-                                                               height=config.camera_height)), seed=config.seed)
+        self.world = SimWorld(config.world_config(), seed=config.seed)
         self.schedule = ServeSchedule(int(config.serve_period_s * 1e9), int(config.first_serve_s * 1e9), config.balls,
                                       load_serve_file(config.serves_file) if config.serves_file else None)
+        self._next_draw = _NextDraw(self.world.launcher)
         self.inbox = _Inbox()
         lockstep = config.mode == "lockstep"
         s = service
@@ -220,6 +258,7 @@ class SimBridge:
         if self._render_thread.is_alive():
             self._snapshots.put(None)
             self._render_thread.join(5.0)
+        self._next_draw.close()
         self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
 
     def _latest_torque(self, t_k: int) -> np.ndarray | None:
@@ -244,13 +283,16 @@ class SimBridge:
         from sim_bridge.launcher import BallState
 
         for cmd in commands:
-            state = None if cmd.mode == "launcher" else BallState(tuple(cmd.p0_WB), tuple(cmd.v0_WB),
-                                                                  tuple(cmd.w0_WB))
-            self.world.serve(state, ball_id=cmd.ball_id)
+            if cmd.mode == "launcher":
+                state, aim = self._next_draw.take()
+                self.world.serve(state, ball_id=cmd.ball_id, aim=aim)
+            else:
+                self.world.serve(BallState(tuple(cmd.p0_WB), tuple(cmd.v0_WB), tuple(cmd.w0_WB)), ball_id=cmd.ball_id)
             self.service.info("serve", ball_id=cmd.ball_id, mode=cmd.mode)
         serve = self.schedule.due(t_k)
         if serve is not None:
-            ball_id, aim = self.world.serve(serve.state)
+            state, aim = (serve.state, None) if serve.state is not None else self._next_draw.take()
+            ball_id, aim = self.world.serve(state, aim=aim)
             target = f"({aim.bounce_target_W[0]:+.2f}, {aim.bounce_target_W[1]:+.2f})" if aim else "replay"
             self.service.info("serve", ball_id=ball_id, target=target)
 
@@ -356,12 +398,14 @@ def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="override sim_bridge.seed")
     parser.add_argument("--duration", type=float, help="override sim_bridge.duration_s [s]")
     parser.add_argument("--serves", help="override sim_bridge.serves_file (docs/serves.md)")
+    parser.add_argument("--serve-protocol", choices=("playable", "whole_court"),
+                        help="override sim_bridge.serve_protocol")
 
 
 def _config(doc: dict[str, Any], args: argparse.Namespace) -> SimBridgeConfig:
     table = dict(doc.get("sim_bridge", {}))
     for key, value in (("mode", args.run_mode), ("seed", args.seed), ("duration_s", args.duration),
-                       ("serves_file", args.serves)):
+                       ("serves_file", args.serves), ("serve_protocol", args.serve_protocol)):
         if value is not None:
             table[key] = value
     return build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)

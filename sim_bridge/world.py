@@ -133,12 +133,20 @@ class CameraRenderer:
         self._renderer.close()
 
 
+def load_scene(config: WorldConfig) -> mujoco.MjModel:
+    """The scene as the world shows it (the launcher where the config puts it), also for replaying a
+    recording into pictures that match what the simulation saw."""
+    model = mujoco.MjModel.from_xml_path(str(config.scene_path))
+    model.body("launcher").pos[:] = config.launcher.p_mouth_W
+    return model
+
+
 class SimWorld:
     """The MuJoCo world with arm, ball, launcher, referee and cameras."""
 
     def __init__(self, config: WorldConfig, seed: int) -> None:
         self.config = config
-        self.model = mujoco.MjModel.from_xml_path(str(config.scene_path))
+        self.model = load_scene(config)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._physics_step_ns = round(m.opt.timestep * 1e9)
@@ -147,7 +155,6 @@ class SimWorld:
                              f"step {self._physics_step_ns} ns")
         self._substeps = config.control_period_ns // self._physics_step_ns
         set_ball_aerodynamics(m, config.magnus)
-        m.body("launcher").pos[:] = config.launcher.p_mouth_W
         self._arm_qpos = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
         self._arm_dof = np.array([m.joint(j).dofadr[0] for j in ARM_JOINTS])
         ball = m.joint("ball_free")
@@ -196,11 +203,12 @@ class SimWorld:
         return BallTruth(self.time_ns, self._ball_id, p, v, w, self._in_play)
 
     # ---- serving -------------------------------------------------------------------------------------
-    def serve(self, state: BallState | None = None, ball_id: int | None = None) -> tuple[int, Aim | None]:
+    def serve(self, state: BallState | None = None, ball_id: int | None = None,
+              aim: Aim | None = None) -> tuple[int, Aim | None]:
         """Put a new ball in play: `state`, or a draw of the launcher protocol. Returns its id and aim.
 
-        `ball_id` defaults to one more than the last ball's (a ServeCommand names its own)."""
-        aim = None
+        `ball_id` defaults to one more than the last ball's (a ServeCommand names its own). `aim`: what
+        `state` was drawn for, when the caller drew it from `self.launcher` itself (ahead of time)."""
         if state is None:
             state, aim = self.launcher.draw()
         self._ball_id = self._ball_id + 1 if ball_id is None else ball_id

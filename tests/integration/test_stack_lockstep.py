@@ -17,9 +17,9 @@ from .bus_harness import REPO
 
 BALLS = 20
 SEED = 0
-#: Floor on the return rate of this seed (measured 10/20 when the floor was set; lockstep is deterministic,
+#: Floor on the return rate of this seed (measured 20/20 when the floor was set; lockstep is deterministic,
 #: so a drop below it is a regression of the stack, not noise).
-MIN_RETURNED = 8
+MIN_RETURNED = 17
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.launcher import BallState, Launcher, LauncherConfig, load_serve_file, write_serve_file
+from sim_bridge.launcher import (
+    BallState,
+    Launcher,
+    LauncherConfig,
+    LaunchSolveError,
+    load_serve_file,
+    write_serve_file,
+)
 from sim_bridge.world import DEFAULT_SCENE
 
 
@@ -88,3 +95,32 @@ def test_wrong_format_and_bad_json(tmp_path):
     path.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         load_serve_file(path)
+
+
+def test_whole_court_keeps_every_draw_and_playable_rejects_short_ones():
+    whole = Launcher(DEFAULT_SCENE, LauncherConfig(protocol="whole_court"), np.random.default_rng(4))
+    playable = Launcher(DEFAULT_SCENE, LauncherConfig(), np.random.default_rng(4))
+    whole_y = [whole.draw()[1].bounce_target_W[1] for _ in range(12)]
+    aims = [playable.draw()[1] for _ in range(4)]
+    assert whole.rejected == 0
+    assert max(whole_y) > -0.6  # short balls are served ...
+    assert playable.rejected == sum(a.rejected_before for a in aims) > 0  # ... and rejected by "playable"
+    for aim in aims:
+        x, z = aim.pass_xz
+        assert 0.0 <= x <= 0.7 and z >= 0.0
+
+
+def test_a_protocol_nothing_passes_stops_with_a_clear_error():
+    launcher = Launcher(DEFAULT_SCENE, LauncherConfig(bounce_y=(-0.3, -0.07), max_draws=3), np.random.default_rng(0))
+    with pytest.raises(LaunchSolveError, match="3 draws in a row do not pass the plane"):
+        launcher.draw()
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"protocol": "short"}, "protocol 'short' is not one of"),
+    ({"pass_plane_y": -1.0}, "must lie behind the robot's end line"),
+    ({"max_draws": 0}, "max_draws must be at least 1"),
+])
+def test_bad_launcher_config_is_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        LauncherConfig(**kwargs)
