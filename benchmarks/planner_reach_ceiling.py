@@ -12,7 +12,7 @@ candidate hitting point p; per serve the levels are:
   IK places the racket centre on p - 27 mm n with the goal's normal, and the hitting joint velocity is
   within the limits.
 
-    python benchmarks/planner_reach_ceiling.py [--balls 100] [--seed 0]
+    python benchmarks/planner_reach_ceiling.py [--balls 100] [--seed 0] [--serve-protocol playable|whole_court]
 
 Prints, per serve, the bounce point and the levels, then the counts and why the rest are out.
 """
@@ -28,6 +28,7 @@ from services.arm_model import load_arm_model
 from services.planner import goal_solver as gs
 from services.planner.config import PlannerConfig
 from services.planner.ik import IKSolver, hit_joint_velocity
+from sim_bridge.launcher import PROTOCOLS, LauncherConfig
 from sim_bridge.world import SimWorld, WorldConfig
 
 MIDDLE = gs.GoalTarget(0.0, 0.775, 0.325)
@@ -77,10 +78,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--balls", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--serve-protocol", choices=PROTOCOLS, default="playable")
     args = ap.parse_args()
     cfg = PlannerConfig()
     ik = IKSolver(load_arm_model(), cfg.ik)
-    world = SimWorld(WorldConfig(render=False), seed=args.seed)
+    world = SimWorld(WorldConfig(render=False, launcher=LauncherConfig(protocol=args.serve_protocol)), seed=args.seed)
     off = cfg.racket_contact_offset
     n_reach = n_ik = 0
     reasons: dict[str, int] = {}
@@ -123,8 +125,8 @@ def main() -> None:
         del aim_bounce
         print(f"{i + 1:3d} after bounce at ({first[0]:+.2f}, {first[1]:+.2f}): reach {any(reach)!s:5s} "
               f"ik {ok_ik!s:5s} end: {why:14s} {note}")
-    print(f"\n{args.balls} serves, seed {args.seed}: {n_reach} come within reach, {n_ik} hittable "
-          f"(IK with the goal normal and joint speeds)")
+    print(f"\n{args.balls} serves ({args.serve_protocol}), seed {args.seed}: {n_reach} come within reach, "
+          f"{n_ik} hittable (IK with the goal normal and joint speeds)")
     for k, n in sorted(reasons.items(), key=lambda kv: -kv[1]):
         print(f"  {n:3d}  {k}")
 

@@ -193,7 +193,14 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                                        "late_ticks": counters["sim_bridge"].get("realtime_ticks_late", 0),
                                        "driver_stale_state_recoveries":
                                            counters["wam_driver"].get("stale_state_recoveries", 0)}
-                          if args.mode == "realtime" else None}
+                          if args.mode == "realtime" else None,
+                          # where a lockstep run's wall time goes: sim_bridge blocked on each barrier
+                          "lockstep": {"wall_s": wall,
+                                       "waiting_for_driver_s":
+                                           counters["sim_bridge"].get("lockstep_wait_driver_us", 0) / 1e6,
+                                       "waiting_for_planner_s":
+                                           counters["sim_bridge"].get("lockstep_wait_planner_us", 0) / 1e6}
+                          if args.mode == "lockstep" else None}
             stroke = (list(collector.stroke), list(collector.stages))
         for sub in subs:
             sub.undeclare()

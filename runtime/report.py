@@ -200,7 +200,7 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
             lines.append(f"| {a:.2f}-{b:.2f} | {row['n']} | {1e3 * row['position_median_m']:.1f} | "
                          f"{1e3 * row['position_p95_m']:.1f} | {1e3 * row['time_median_s']:.1f} | "
                          f"{1e3 * row['time_p95_s']:.1f} |")
-    for key in ("hop_latency_ms", "realtime", "timings_ms", "counters"):
+    for key in ("hop_latency_ms", "realtime", "lockstep", "timings_ms", "counters"):
         if s.get(key):
             lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(s[key], indent=1), "```"]
     lines += ["", "## Plots", ""] + [f"![{title}]({path})" for title, path in plots.items()]

@@ -4,12 +4,17 @@ It starts the router, then every service of the deployment that exists in this c
 one's liveliness token, prefixes and streams their logs, and prints each referee outcome with the running
 return rate. Ctrl-C (or SIGTERM) stops all of them cleanly; if one of them dies, the others are stopped
 and `tt up` exits with a message naming it.
+
+It also records the first seconds of sim time (arm, ball, outcomes; runtime/recording.py) and, once the
+stack has stopped, renders that recording into an mp4 from the spectator camera (`--record DIR`,
+`--record-seconds S`, `--no-record`).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import os
 import signal
 import subprocess
@@ -23,6 +28,8 @@ from typing import Any
 from interfaces import keys
 from runtime.bus import config_from_table
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.recording import RECORDING_FILE, VIDEO_FILE, Recorder, RecordingConfig, load_recording, render_video
+from runtime.recording import subscribe as subscribe_recorder
 from runtime.service import make_logger
 
 #: Services in start order, and the module that runs each.
@@ -106,12 +113,65 @@ class Stack:
             self._log = None
 
 
+def _positive_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return value
+
+
+def _interrupt(_signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _render_recording(stack: Stack, recorder: Recorder, out_dir: Path, config: RecordingConfig) -> bool:
+    """After the stack has stopped: close the recording, say what it holds, render it. False on failure."""
+    from sim_bridge.world import WorldConfig
+
+    counters = recorder.close()
+    recording = load_recording(recorder.path)
+    span_s = (recording.t_arm_ns[-1] - recording.t_arm_ns[0]) / 1e9 if len(recording.t_arm_ns) else 0.0
+    stack.say("tt up", f"recording: {recorder.path} ({span_s:.1f} s of sim time: {len(recording.t_arm_ns)} arm "
+                       f"states, {len(recording.t_ball_ns)} ball states, {len(recording.outcomes)} outcomes; "
+                       f"{counters.get('malformed', 0)} malformed messages dropped)")
+    if not len(recording.t_arm_ns):
+        stack.say("tt up", "no video: no arm state was recorded")
+        return True
+    video = out_dir / VIDEO_FILE
+    stack.say("tt up", f"rendering {video} from the {config.camera} camera (Ctrl-C skips it)")
+    for signum in (signal.SIGINT, signal.SIGTERM):  # the stack is down: a stop now ends the rendering
+        signal.signal(signum, _interrupt)
+    try:
+        result = render_video(recording, video, WorldConfig(), config)
+    except KeyboardInterrupt:
+        stack.say("tt up", f"video interrupted: {video} holds the frames so far; the recording is {recorder.path}")
+        return True
+    except (RuntimeError, ValueError, OSError) as exc:
+        stack.say("tt up", f"no video: {exc}")
+        return False
+    stack.say("tt up", f"video: {result.path} ({result.frames} frames, {config.fps} fps, {config.width_px}x"
+                       f"{config.height_px}, rendered in {result.wall_s:.1f} s)")
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tt up", description=__doc__)
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     parser.add_argument("--run-mode", choices=("realtime", "lockstep"), help="override sim_bridge.mode")
     parser.add_argument("--duration", type=float, help="stop after this much sim time [s]")
+    record = parser.add_mutually_exclusive_group()
+    record.add_argument("--record", type=Path, default=Path("out/up"), metavar="DIR",
+                        help=f"write {RECORDING_FILE} and, after the stop, {VIDEO_FILE} here (default out/up)")
+    record.add_argument("--no-record", action="store_true", help="neither record nor render a video")
+    parser.add_argument("--record-seconds", type=_positive_seconds, default=20.0, metavar="S",
+                        help="record the first S seconds of sim time (default 20)")
     args = parser.parse_args(argv)
+    if not args.no_record and args.record.exists() and not args.record.is_dir():
+        parser.error(f"--record: {args.record} exists and is not a directory")
     log = make_logger("tt up")
     try:
         doc = load_deployment(args.config)
@@ -126,6 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration:
         sim_args += ["--duration", str(args.duration)]
     services_args = ["--run-mode", args.run_mode] if args.run_mode else []
+    recording = None if args.no_record else RecordingConfig(duration_s=args.record_seconds)
+    recorder = None
+    if recording is not None:
+        try:
+            recorder = Recorder(args.record / RECORDING_FILE, recording,
+                                header={"config": str(args.config), "run_mode": args.run_mode or "from config"})
+        except OSError as exc:
+            parser.error(f"--record: cannot write {args.record / RECORDING_FILE}: {exc}")
     stack = Stack(args.config, {"sim_bridge": sim_args, "wam_driver": services_args, "vision": services_args,
                                 "planner": services_args})
     stopping = threading.Event()
@@ -136,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
 
     stack.start("router", "runtime.router")
     session = None
+    stop_recording = None
+    code = 0
     try:
         deadline = time.monotonic() + up.ready_timeout_s
         while session is None:
@@ -145,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                 if time.monotonic() > deadline or stack.dead():
                     raise
                 time.sleep(0.2)
+        if recorder is not None:  # before any service starts: the recording begins at sim time 0
+            stop_recording = subscribe_recorder(session, recorder)
         results = {"returned": 0, "balls": 0}
 
         def on_outcome(sample: Any) -> None:
@@ -174,20 +246,29 @@ def main(argv: list[str] | None = None) -> int:
         stack.say("tt up", "stack up: " + ", ".join(wanted) + (f" (not in this checkout: {', '.join(missing)})"
                                                              if missing else "") + "; Ctrl-C stops it")
         while not stopping.is_set():
+            if stop_recording is not None and recorder is not None and recorder.done:
+                stop_recording()
+                stop_recording = None
+                stack.say("tt up", f"recorded the first {args.record_seconds:g} s of sim time")
             dead = stack.dead()
             if dead:
-                name, code = dead
-                if name == "sim_bridge" and code == 0:
+                name, exit_code = dead
+                if name == "sim_bridge" and exit_code == 0:
                     stack.say("tt up", "sim_bridge finished its run; stopping the stack")
                     break
-                raise RuntimeError(f"{name} exited with code {code}; stopping the stack")
+                raise RuntimeError(f"{name} exited with code {exit_code}; stopping the stack")
             time.sleep(0.1)
-        return 0
     except (RuntimeError, ConnectionError) as exc:
         log.error(str(exc))
-        return 1
+        code = 1
     finally:
+        if stop_recording is not None:
+            stop_recording()
         if session is not None:
             session.close()
         stack.stop_all()
         stack.say("tt up", "stopped")
+    if recorder is not None and recording is not None and not _render_recording(stack, recorder, args.record,
+                                                                                  recording):
+        code = code or 1
+    return code

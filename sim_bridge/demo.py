@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from interfaces.messages import OUTCOMES
+from sim_bridge.video import VideoWriter
 from sim_bridge.world import SimWorld, WorldConfig
 
 #: RL joint PD gains (shared/reference/barrett_wam.md, 1.3): Kp [N m/rad], Kd [N m s/rad].
@@ -29,14 +30,7 @@ def hold_posture_torque(world: SimWorld, q_hold: np.ndarray) -> np.ndarray:
 def run(balls: int, seed: int, video: Path | None, fps: int = 30) -> Counter:
     world = SimWorld(WorldConfig(render=False), seed=seed)
     q_hold = np.array(world.config.q_initial)
-    writer = None
-    if video is not None:
-        import cv2
-
-        video.parent.mkdir(parents=True, exist_ok=True)
-        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 360))
-        if not writer.isOpened():
-            raise RuntimeError(f"cannot write video {video}")
+    writer = VideoWriter(video, fps, 640, 360) if video is not None else None
     counts: Counter = Counter()
     frame_period_ns = 1_000_000_000 // fps
     next_frame_ns = 0
@@ -53,16 +47,16 @@ def run(balls: int, seed: int, video: Path | None, fps: int = 30) -> Counter:
                 print(f"ball {outcome.ball_id:3d} ({n + 1}/{balls}) aimed at ({bounce[0]:+.2f}, {bounce[1]:+.2f}) m: "
                       f"{outcome.outcome:10s} {where}", flush=True)
             if writer is not None and world.time_ns >= next_frame_ns:
-                writer.write(world.render("spectator", 640, 360)[..., ::-1])
+                writer.write(world.render("spectator", 640, 360))
                 next_frame_ns += frame_period_ns
     if writer is not None:
-        writer.release()
+        writer.close()
     world.close()
     wall = time.monotonic() - started
     print(f"\n{balls} balls in {world.time_ns / 1e9:.1f} s simulated, {wall:.1f} s wall time")
     print("outcomes: " + ", ".join(f"{k} {counts[k]}" for k in OUTCOMES if counts[k]))
-    if video is not None:
-        print(f"video: {video}")
+    if writer is not None:
+        print(f"video: {video} ({writer.frames} frames)")
     return counts
 
 

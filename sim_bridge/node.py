@@ -341,8 +341,11 @@ class SimBridge:
                                       dist=c.dist, R_CW=c.R_CW, t_CW=c.t_CW))
 
     # ---- lockstep waits --------------------------------------------------------------------------------
-    def _wait(self, ready: Any, what: str) -> None:
-        deadline = time.monotonic() + self.config.answer_timeout_s
+    def _wait(self, ready: Any, what: str, counter: str) -> None:
+        """Block until `ready()`; the wall time spent waiting adds to the counter `counter` [us], which
+        tells where a lockstep run's time goes (`tt bench` reports it)."""
+        start = time.monotonic()
+        deadline = start + self.config.answer_timeout_s
         with self.inbox.cond:
             while not ready():
                 if self.service.stopping.is_set():
@@ -351,6 +354,7 @@ class SimBridge:
                 if remaining <= 0:
                     raise AnswerTimeoutError(f"no answer from {what} within {self.config.answer_timeout_s} s")
                 self.inbox.cond.wait(min(remaining, 0.1))
+        self.service.count(counter, round((time.monotonic() - start) * 1e6))
 
     def _wait_for_participants(self) -> None:
         """Lockstep starts only when every participant is alive and listening: a lost first tick would
@@ -373,7 +377,7 @@ class SimBridge:
 
     def _wait_for_torque(self, seq: int) -> np.ndarray | None:
         """The answer to tick seq: a torque, or None when the driver asks for the brakes."""
-        self._wait(lambda: seq in self.inbox.torques, f"wam_driver for tick {seq}")
+        self._wait(lambda: seq in self.inbox.torques, f"wam_driver for tick {seq}", "lockstep_wait_driver_us")
         with self.inbox.cond:
             tau = self.inbox.torques.pop(seq, None)
         return tau
@@ -384,7 +388,8 @@ class SimBridge:
         if not due:
             return
         last = due[-1]
-        self._wait(lambda: self.inbox.answered_obs_seq >= last, f"planner for frame set {last}")
+        self._wait(lambda: self.inbox.answered_obs_seq >= last, f"planner for frame set {last}",
+                   "lockstep_wait_planner_us")
         while self._frames_waiting and self._frames_waiting[0][0] <= last:
             self._frames_waiting.popleft()
         with self.inbox.cond:

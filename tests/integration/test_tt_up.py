@@ -1,4 +1,5 @@
-"""`tt up` and the service lifecycle with real processes: ready, liveliness, clean stop, a dead service."""
+"""`tt up` and the service lifecycle with real processes: ready, liveliness, clean stop, a dead service, the
+recording and its video."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import cv2
 
 from .bus_harness import REPO, Processes, free_port, is_alive, session, wait_alive, write_config
 
@@ -23,10 +26,32 @@ services = ["sim_bridge"]
 """
 
 
-def start_up(cfg) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "runtime.cli", "up", "--config", str(cfg)], cwd=REPO,
+LOCKSTEP_ALONE = """
+[sim_bridge]
+mode = "lockstep"
+render = false
+serve_period_s = 1.0
+wait_for = []
+
+[up]
+services = ["sim_bridge"]
+"""
+
+
+def start_up(cfg, *args: str) -> subprocess.Popen:
+    """`tt up` with `args` (e.g. `--no-record`: tests never write into the checkout's out/)."""
+    return subprocess.Popen([sys.executable, "-m", "runtime.cli", "up", "--config", str(cfg), *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def video_frames(path: Path) -> int:
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n
 
 
 def read_until(proc: subprocess.Popen, pattern: str, timeout: float = 60.0) -> list[str]:
@@ -44,7 +69,7 @@ def read_until(proc: subprocess.Popen, pattern: str, timeout: float = 60.0) -> l
 def test_tt_up_starts_streams_and_stops_on_ctrl_c(tmp_path):
     port = free_port()
     cfg = write_config(tmp_path, port, CONFIG)
-    up = start_up(cfg)
+    up = start_up(cfg, "--record", str(tmp_path / "rec"), "--record-seconds", "1")
     try:
         lines = read_until(up, r"stack up")
         s = session(port)
@@ -53,8 +78,9 @@ def test_tt_up_starts_streams_and_stops_on_ctrl_c(tmp_path):
         assert any("[sim_bridge" in line and "ready" in line for line in lines)
         pids = [int(m) for m in re.findall(r"started \w+ \(pid (\d+)\)", "\n".join(lines))]
         up.send_signal(signal.SIGINT)
-        up.wait(15)
-        assert up.returncode == 0
+        rest = up.communicate(timeout=30)[0]
+        assert up.returncode == 0, rest
+        assert re.search(r"video: \S+up\.mp4 \(\d+ frames", rest), rest  # rendered after the stop
         time.sleep(0.5)
         for pid in pids:  # gone, or a zombie waiting to be reaped
             stat = Path(f"/proc/{pid}/stat")
@@ -69,7 +95,7 @@ def test_tt_up_starts_streams_and_stops_on_ctrl_c(tmp_path):
 def test_tt_up_stops_everything_when_a_service_dies(tmp_path):
     port = free_port()
     cfg = write_config(tmp_path, port, CONFIG)
-    up = start_up(cfg)
+    up = start_up(cfg, "--no-record")
     try:
         lines = read_until(up, r"stack up")
         pid = int(re.search(r"started sim_bridge \(pid (\d+)\)", "\n".join(lines)).group(1))
@@ -77,6 +103,32 @@ def test_tt_up_stops_everything_when_a_service_dies(tmp_path):
         rest = up.communicate(timeout=20)[0]
         assert up.returncode == 1
         assert "sim_bridge exited with code -9; stopping the stack" in rest
+        assert "recording:" not in rest
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+
+
+def test_tt_up_records_a_lockstep_run_and_renders_it_after_the_stop(tmp_path):
+    port = free_port()
+    cfg = write_config(tmp_path, port, LOCKSTEP_ALONE)
+    out = tmp_path / "rec"
+    up = start_up(cfg, "--duration", "2.5", "--record", str(out), "--record-seconds", "2")
+    try:
+        text = up.communicate(timeout=90)[0]
+        assert up.returncode == 0, text
+        assert "sim_bridge finished its run" in text and "recorded the first 2 s of sim time" in text
+        recording = re.search(r"recording: (\S+) \(2\.0 s of sim time: (\d+) arm states, (\d+) ball states, "
+                              r"(\d+) outcomes; 0 malformed messages dropped\)", text)
+        assert recording, text
+        assert Path(recording.group(1)) == out / "recording.jsonl"
+        assert 120 <= int(recording.group(2)) <= 126 and 120 <= int(recording.group(3)) <= 126  # 500 Hz / 8
+        assert int(recording.group(4)) >= 1  # the ball served at 0.5 s was decided before 2 s
+        video = re.search(r"video: (\S+) \((\d+) frames, 30 fps, 640x480", text)
+        assert video, text
+        assert Path(video.group(1)) == out / "up.mp4"
+        assert int(video.group(2)) == video_frames(out / "up.mp4") >= 59  # 2 s at 30 fps
     finally:
         if up.poll() is None:
             up.kill()
