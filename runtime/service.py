@@ -200,8 +200,11 @@ def run_node(name: str, description: str, argv: list[str] | None,
     """The entry point every service shares: flags, the deployment file (a bad one stops the process
     before anything starts, exit 2), the bus session, signal handling, `node.run()`, a clean close.
     An expected failure (`errors`) is logged and exits 1. `add_arguments(parser)` adds a node's own
-    flags; `make_config(doc)` (or `make_config(doc, args)` when it has any) builds its config."""
+    flags; `make_config(doc)` (or `make_config(doc, args)` when it has any) builds its config. SIGUSR1 prints
+    every thread's stack to stderr (a stuck service shows where it waits)."""
     import argparse
+    import faulthandler
+    import signal
 
     from runtime.bus import add_bus_arguments, bus_from_arguments
     from runtime.deployment import (
@@ -229,6 +232,7 @@ def run_node(name: str, description: str, argv: list[str] | None,
     except ConfigError as exc:
         print(f"{service_name}: {exc}", file=sys.stderr)
         return 2
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: where is a stuck service?
     service = Service(service_name, bus)
     service.install_signal_handlers()
     try:

@@ -45,6 +45,18 @@ def start_up(cfg, *args: str) -> subprocess.Popen:
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+def stop_up(up: subprocess.Popen) -> None:
+    """Stop a `tt up` that is still running the way a user does (Ctrl-C), so that it stops the processes it
+    started; kill it only if it does not exit."""
+    if up.poll() is None:
+        up.send_signal(signal.SIGINT)
+        try:
+            up.wait(20)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            up.wait()
+
+
 def video_frames(path: Path) -> int:
     cap = cv2.VideoCapture(str(path))
     n = 0
@@ -54,7 +66,7 @@ def video_frames(path: Path) -> int:
     return n
 
 
-def read_until(proc: subprocess.Popen, pattern: str, timeout: float = 60.0) -> list[str]:
+def read_until(proc: subprocess.Popen, pattern: str, timeout: float = 90.0) -> list[str]:  # > up.ready_timeout_s
     lines, deadline = [], time.monotonic() + timeout
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
@@ -87,9 +99,7 @@ def test_tt_up_starts_streams_and_stops_on_ctrl_c(tmp_path):
             assert not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] == "Z"
         s.close()
     finally:
-        if up.poll() is None:
-            up.kill()
-            up.wait()
+        stop_up(up)
 
 
 def test_tt_up_stops_everything_when_a_service_dies(tmp_path):
@@ -105,9 +115,7 @@ def test_tt_up_stops_everything_when_a_service_dies(tmp_path):
         assert "sim_bridge exited with code -9; stopping the stack" in rest
         assert "recording:" not in rest
     finally:
-        if up.poll() is None:
-            up.kill()
-            up.wait()
+        stop_up(up)
 
 
 def test_tt_up_records_a_lockstep_run_and_renders_it_after_the_stop(tmp_path):
@@ -119,20 +127,25 @@ def test_tt_up_records_a_lockstep_run_and_renders_it_after_the_stop(tmp_path):
         text = up.communicate(timeout=90)[0]
         assert up.returncode == 0, text
         assert "sim_bridge finished its run" in text and "recorded the first 2 s of sim time" in text
-        recording = re.search(r"recording: (\S+) \(2\.0 s of sim time: (\d+) arm states, (\d+) ball states, "
+        recording = re.search(r"recording: (\S+) \((\d\.\d) s of sim time: (\d+) arm states, (\d+) ball states, "
                               r"(\d+) outcomes; 0 malformed messages dropped\)", text)
         assert recording, text
         assert Path(recording.group(1)) == out / "recording.jsonl"
-        assert 120 <= int(recording.group(2)) <= 126 and 120 <= int(recording.group(3)) <= 126  # 500 Hz / 8
-        assert int(recording.group(4)) >= 1  # the ball served at 0.5 s was decided before 2 s
+        # sim_bridge alone does not wait for subscribers: the first ticks may go out before the recorder's
+        # subscription has reached the router, so the recording can start a little after t = 0
+        recorded_s = float(recording.group(2))
+        assert 1.5 <= recorded_s <= 2.0
+        for count in (int(recording.group(3)), int(recording.group(4))):
+            # one in 8 of the 500 Hz states; alone, sim_bridge runs lockstep at several times real time, and
+            # the bus may drop a few of the recorder's samples (they are not lockstep participants)
+            assert 0.8 * 500 / 8 * recorded_s <= count <= 500 / 8 * recorded_s + 4
+        assert int(recording.group(5)) >= 1  # the ball served at 0.5 s was decided before 2 s
         video = re.search(r"video: (\S+) \((\d+) frames, 30 fps, 640x480", text)
         assert video, text
         assert Path(video.group(1)) == out / "up.mp4"
         assert int(video.group(2)) == video_frames(out / "up.mp4") >= 59  # 2 s at 30 fps
     finally:
-        if up.poll() is None:
-            up.kill()
-            up.wait()
+        stop_up(up)
 
 
 def test_a_service_stops_cleanly_within_2_s_on_sigterm_and_sigint(tmp_path):
