@@ -236,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             stack.start(name, SERVICES[name])
         for name in wanted:
             while not any(r.ok is not None for r in session.liveliness().get(keys.alive_key(name), timeout=0.5)):
+                # the query returns at once while no token exists: without a pause this loop (and the router
+                # answering it) would take the CPU from the very services it waits for
+                time.sleep(0.1)
                 dead = stack.dead()
                 if dead:
                     raise RuntimeError(f"{dead[0]} exited with code {dead[1]} before it was ready")
