@@ -40,6 +40,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+#: The timing probes listen for at least this much sim time, and at most this much [ns].
+PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 10_000_000_000, 60_000_000_000
+
+
 class Collector:
     """Listens to the bus during a multi-process run and builds the per-ball records and timings."""
 
@@ -49,18 +53,38 @@ class Collector:
         self.decided: list[int] = []
         self.arrivals: dict[str, dict[int, int]] = defaultdict(dict)  # what -> seq -> wall arrival [ns]
         self.sim_ns = 0
+        self.sim0_ns: int | None = None  # the first ball truth's stamp
         self.stroke: list[tuple[int, list[float]]] = []  # (t, q) from the driver
         self.stages: list[tuple[int, str]] = []  # (t_obs, stage)
         self._ball_in_play = 0
 
-    def attach(self, session: Any) -> list[Any]:
-        subs = []
-        for key, fn in ((keys.SIM_OUTCOME, self._on_outcome), (keys.SIM_BALL_TRUTH, self._on_truth),
-                        (keys.PLANNER_STATUS, self._on_status), (keys.WAM_STATE, self._on_wam_state),
-                        (keys.VISION_BALL, self._on_observation), (keys.camera_frame_key("cam_left"), self._on_frame),
-                        (keys.SIM_WAM_STATE, self._on_tick), (keys.SIM_WAM_TORQUE, self._on_torque)):
-            subs.append(session.declare_subscriber(key, self._wrap(fn)))
-        return subs
+    def attach(self, session: Any) -> tuple[list[Any], list[Any]]:
+        """Subscribe; returns (what the records need for the whole run, the timing probes).
+
+        The probes (every control tick, torque, frame and driver state) cost this listener and the router
+        about a fifth of a core, which a 2-core machine needs for the stack itself; `probes_done` says when
+        they have seen enough (hop latencies and the first returned stroke) to be undeclared."""
+        def declare(pairs):
+            return [session.declare_subscriber(key, self._wrap(fn)) for key, fn in pairs]
+
+        records = declare(((keys.SIM_OUTCOME, self._on_outcome), (keys.SIM_BALL_TRUTH, self._on_truth),
+                           (keys.PLANNER_STATUS, self._on_status)))
+        probes = declare(((keys.WAM_STATE, self._on_wam_state), (keys.VISION_BALL, self._on_observation),
+                          (keys.camera_frame_key("cam_left"), self._on_frame), (keys.SIM_WAM_STATE, self._on_tick),
+                          (keys.SIM_WAM_TORQUE, self._on_torque)))
+        return records, probes
+
+    def probes_done(self, min_sim_ns: int = PROBE_MIN_SIM_NS, max_sim_ns: int = PROBE_MAX_SIM_NS) -> bool:
+        """Enough timing samples: `min_sim_ns` of sim time and one returned ball's whole stroke (1 s past its
+        contact, for the Fig. 2 plot), or `max_sim_ns` whatever happened. Call with the lock held."""
+        if self.sim0_ns is None:
+            return False
+        elapsed = self.sim_ns - self.sim0_ns
+        if elapsed >= max_sim_ns:
+            return True
+        hit = next((self.records[b].racket_contact_ns for b in self.decided
+                    if self.records[b].outcome == "returned" and self.records[b].racket_contact_ns), None)
+        return elapsed >= min_sim_ns and hit is not None and self.sim_ns > hit + 1_000_000_000
 
     def _wrap(self, fn):
         def on(sample):
@@ -72,6 +96,8 @@ class Collector:
 
     def _on_truth(self, m, _now):
         self.sim_ns = max(self.sim_ns, m.stamp_ns)
+        if self.sim0_ns is None:
+            self.sim0_ns = m.stamp_ns
         if m.in_play:
             rec = self.records.get(m.ball_id)
             if rec is None:
@@ -151,10 +177,10 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.2)
-        subs = collector.attach(session)
+        subs, probes = collector.attach(session)
         for name in ("sim_bridge", "wam_driver", "vision", "planner"):
             stack.start(name, SERVICES[name])
-        started, sim0 = time.monotonic(), None
+        started, sim0, probes_sim_s = time.monotonic(), None, None
         shown = 0
         while True:
             dead = stack.dead()
@@ -164,6 +190,11 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                 decided = [b for b in collector.decided if collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
                     sim0, wall0 = collector.sim_ns, time.monotonic()
+                if probes and collector.probes_done():
+                    for sub in probes:
+                        sub.undeclare()
+                    probes = []
+                    probes_sim_s = (collector.sim_ns - sim0) / 1e9
                 new = decided[shown:]
                 rows = [(b, collector.records[b].outcome) for b in new]
             for i, (b, outcome) in enumerate(rows, start=shown + 1):
@@ -188,6 +219,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
             missed = counters["sim_bridge"].get("realtime_ticks_without_new_torque", 0)
             extra_meta = {"sim_time_s": sim_s, "wall_time_s": wall, "real_time_factor": sim_s / wall,
                           "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started,
+                          "hop_latency_window_sim_s": probes_sim_s or sim_s,
                           "counters": counters,
                           "realtime": {"ticks": ticks, "ticks_without_new_torque": missed,
                                        "late_ticks": counters["sim_bridge"].get("realtime_ticks_late", 0),
@@ -202,7 +234,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                                            counters["sim_bridge"].get("lockstep_wait_planner_us", 0) / 1e6}
                           if args.mode == "lockstep" else None}
             stroke = (list(collector.stroke), list(collector.stages))
-        for sub in subs:
+        for sub in subs + probes:
             sub.undeclare()
     finally:
         if session is not None:

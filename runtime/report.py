@@ -202,6 +202,9 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
                          f"{1e3 * row['time_p95_s']:.1f} |")
     for key in ("hop_latency_ms", "realtime", "lockstep", "timings_ms", "counters"):
         if s.get(key):
-            lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(s[key], indent=1), "```"]
+            title = key.replace("_", " ")
+            if key == "hop_latency_ms" and s.get("hop_latency_window_sim_s"):
+                title += f" (listened for the first {s['hop_latency_window_sim_s']:.1f} s of sim time)"
+            lines += ["", f"## {title}", "", "```", json.dumps(s[key], indent=1), "```"]
     lines += ["", "## Plots", ""] + [f"![{title}]({path})" for title, path in plots.items()]
     return "\n".join(lines) + "\n"
