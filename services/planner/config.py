@@ -65,6 +65,9 @@ class PlannerConfig:
     max_goal_tries: int = 3  # rounds over the planes (a fresh goal target each) for a first plan
     max_attempts_per_update: int = 1  # hit-plan attempts (goal + IK + checks, ~7 ms each) per observation
     zero_tilt_rate: bool = True  # ask zero angular velocity of the normal at the hit
+    #: [rad] the driver follows a sent trajectory when its desired posture is within this of it (the driver's
+    #: own splice tolerance, wam_driver.splice_q_tol_rad)
+    follow_tol_rad: float = 1e-3
     # -- parts -------------------------------------------------------------------------------------
     ik: IKConfig = field(default_factory=IKConfig)
     checks: TrajectoryChecks = field(default_factory=TrajectoryChecks)
@@ -75,7 +78,7 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         positive = ("t_e", "d", "d_t", "min_replan_s", "min_hit_s", "lost_timeout_ns", "finish_s", "min_finish_s",
-                    "posture_speed", "min_move_s", "max_goal_tries", "max_attempts_per_update")
+                    "posture_speed", "min_move_s", "max_goal_tries", "max_attempts_per_update", "follow_tol_rad")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

@@ -18,6 +18,7 @@ passed in, so a run is reproducible from its seed.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from itertools import islice
@@ -65,6 +66,7 @@ class PlannerCounters:
     infeasible_plans: int = 0  # plan attempts (hit or posture) that failed a check
     hit_plan_failures: int = 0  # plan/re-plan commands that found no feasible plan at all
     lost_balls: int = 0  # hitting aborted because the ball was lost
+    rebased: int = 0  # the driver did not follow the last trajectory: the next plan starts where it is
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,8 @@ class PlannerCore:
         self.ik = IKSolver(arm, config.ik)
         self.trajectories = TrajectoryPlanner(arm, config.checks, config.posture_speed, config.min_move_s)
         self.counters = PlannerCounters()
-        self._traj: JointTrajectory | None = None  # last trajectory sent
+        self._traj: JointTrajectory | None = None  # last trajectory sent (the one new plans splice onto)
+        self._sent: deque[JointTrajectory] = deque(maxlen=8)  # recent trajectories, oldest first
         self._going_to: str | None = None  # what the last trajectory does: 'awaiting', 'preparation', 'hit'
         self._seq = 0
         self._last_obs_ns: int | None = None
@@ -146,7 +149,34 @@ class PlannerCore:
         self.counters.arm_states += 1
         self._arm = (stamp_ns, q_arr.copy(), qd_arr.copy())
         self._advance_time(stamp_ns)
+        self._follow_driver(stamp_ns, q_arr)
         return True
+
+    def _follow_driver(self, t_ns: int, q_driver: np.ndarray) -> None:
+        """Splice new plans onto what the driver really commands, not onto what was sent.
+
+        `q_driver` is the driver's desired posture at t_ns. A driver can refuse a trajectory (it no
+        longer fit where the arm was) or drop it for a hold after a fault; in realtime that happens when
+        the state stream stalls. Every later plan spliced onto the dropped one would be refused too, so:
+        when the latest started trajectory does not pass through q_driver at t_ns, the planner takes the
+        newest earlier one that does, or none (the next plan starts from the driver's posture at rest).
+        In lockstep the driver follows every trajectory and this never acts.
+        """
+        started = [tr for tr in self._sent if tr.segments[0].t0_ns <= t_ns]
+        tol = self.config.follow_tol_rad
+        for i, tr in enumerate(reversed(started)):
+            if float(np.max(np.abs(state_at(tr, t_ns).q - q_driver))) <= tol:
+                if i > 0:  # the driver kept an older trajectory: the ones after it were refused
+                    self._rebase(tr)
+                return
+        if started:
+            self._rebase(None)
+
+    def _rebase(self, followed: JointTrajectory | None) -> None:
+        self.counters.rebased += 1
+        while self._sent and self._sent[-1] is not followed:
+            self._sent.pop()
+        self._traj = followed
 
     def on_clock(self, stamp_ns: int) -> None:
         """The current time (tt/clock in simulation), for refusing observations from the future."""
@@ -414,6 +444,7 @@ class PlannerCore:
         self._seq += 1
         traj = JointTrajectory(stamp_ns=t_ns, seq=self._seq, segments=plan.segments)
         self._traj = traj
+        self._sent.append(traj)
         self.counters.trajectories += 1
         out.append(traj)
 

@@ -223,3 +223,36 @@ def test_stage_names_are_the_bus_names():
     from interfaces.messages import STAGES
 
     assert tuple(str(s) for s in Stage) == STAGES
+
+
+def test_a_plan_the_driver_dropped_is_not_spliced_onto(arm):
+    """The driver reports what it commands; when that is off the sent trajectory (refused, or a hold after a
+    fault), the next plan starts from the driver's posture, at rest, instead of from the dropped plan."""
+    core = new_core(arm)
+    obs = served()
+    sent, k = [], 0
+    while not sent:  # up to the first trajectory
+        t, p = obs[k]
+        core.on_clock(t)
+        sent = [o for o in core.on_observation(t, p) if isinstance(o, JointTrajectory)]
+        k += 1
+    first = sent[0]
+    t_follow = first.segments[0].t0_ns + 40 * MS
+    # the driver follows it: nothing changes
+    assert core.on_arm_state(t_follow, state_at(first, t_follow).q, np.zeros(7))
+    assert core.counters.rebased == 0
+    # the driver dropped it and holds 0.05 rad away
+    q_hold = state_at(first, t_follow).q + 0.05
+    assert core.on_arm_state(t_follow + 2 * MS, q_hold, np.zeros(7))
+    assert core.counters.rebased == 1
+    later = []
+    for t, p in obs[k:]:
+        if t <= t_follow:
+            continue
+        core.on_clock(t)
+        later += [o for o in core.on_observation(t, p) if isinstance(o, JointTrajectory)]
+        if later:
+            break
+    assert later, "the planner planned nothing after the re-base"
+    start = state_at(later[0], later[0].segments[0].t0_ns)
+    assert np.allclose(start.q, q_hold, atol=1e-9) and np.allclose(start.qd, 0.0, atol=1e-9)
