@@ -15,7 +15,8 @@ line) inside the forehand window `pass_x`, above table height. Rejected draws ar
 same generator, so the stream stays seeded. Why: a ball bouncing in the front 40 % of the half-court
 bounces again on the table, or drops below it, long before it comes near a robot that stands behind its
 end line (`benchmarks/planner_reach_ceiling.py --serve-protocol whole_court`, seed 0: 56 of 100 never
-come within reach), so the paper's plane could never be passed by them. Protocol "whole_court" keeps every draw (DESIGN's text).
+come within reach), so the paper's plane could never be passed by them. Protocol "whole_court" keeps
+every draw (DESIGN's text).
 """
 
 from __future__ import annotations
