@@ -77,7 +77,8 @@ class PlannerNode:
         self._last_stage = ""
         service.subscribe(keys.VISION_BALL, lambda _k, m: self._observations.put(m))
         service.subscribe(keys.WAM_STATE, self._on_wam_state)
-        service.subscribe(keys.CLOCK, self._on_clock)
+        if not lockstep:  # the sim clock only judges stale observations in realtime (500 Hz: not for nothing)
+            service.subscribe(keys.CLOCK, self._on_clock)
 
     def _on_wam_state(self, _key: str, msg: WamState) -> None:
         with self._states_cond:
