@@ -62,8 +62,8 @@ class Topic:
 
 
 TOPICS: tuple[Topic, ...] = (
-    Topic(CLOCK, Clock, "sim_bridge", ("all",), 500.0,
-          "sim time, one per control tick; services in sim run on it"),
+    Topic(CLOCK, Clock, "sim_bridge", ("planner (realtime)",), 500.0,
+          "sim time, one per control tick; in realtime the planner judges stale observations by it"),
     Topic(SIM_CAMERA_FRAME, CameraFrame, "sim_bridge", ("vision",), 60.0,
           "rendered image of camera <name>", name_field="camera"),
     Topic(SIM_CAMERA_CALIBRATION, CameraCalibration, "sim_bridge", ("vision",), 1.0,
