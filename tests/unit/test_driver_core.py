@@ -10,18 +10,13 @@ import pytest
 
 from interfaces.messages import WAM_STATES, JointTrajectory, WamState, WamStatus
 from interfaces.trajectory import evaluate, quintic_segment
-from services.arm_model import DEFAULT_WAM_MJCF, load_arm_model
+from services.arm_model import DEFAULT_WAM_MJCF
 from services.wam_driver import DriverConfig, DriverCore, tick_with_backend
 from services.wam_driver.backends.fake import Q_REST_RIGHT, FakeBackend
 
 PERIOD = 2_000_000
 Q0 = np.array(Q_REST_RIGHT)
 ZERO = np.zeros(7)
-
-
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
 
 
 @pytest.fixture

@@ -7,18 +7,12 @@ import pytest
 
 from interfaces.messages import JointTrajectory
 from interfaces.trajectory import eval_quintic, quintic_segment
-from services.arm_model import load_arm_model
 from services.wam_driver.backends.fake import Q_REST_RIGHT
 from services.wam_driver.config import DriverConfig
 from services.wam_driver.safety import TrajectoryChecker, clamp_torque, malformed_reason, state_fault
 
 Q0 = np.array(Q_REST_RIGHT)
 ZERO = np.zeros(7)
-
-
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
 
 
 @pytest.fixture(scope="module")

@@ -7,13 +7,11 @@ import numpy as np
 import pytest
 
 from interfaces.messages import JointTrajectory, PlannerStatus
-from services.arm_model import load_arm_model
 from services.planner import ball_model as bm
 from services.planner import goal_solver as gs
 from services.planner.config import PlannerConfig
 from services.planner.core import PlannerCore, StatusReport
 from services.planner.fsm import Stage
-from services.planner.ik import IKSolver
 from services.planner.trajectory_planner import state_at
 
 MS = 1_000_000
@@ -22,16 +20,6 @@ CFG = PlannerConfig()
 P0 = np.array([0.0, 1.62, 0.1])  # launcher serve, seed 0, first draw (see test_planner_fsm.py)
 V0 = np.array([1.2961, -7.5446, 1.9702])
 Q_AWAIT = np.array(CFG.q_awaiting)
-
-
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
-
-
-@pytest.fixture(scope="module")
-def ik(arm):
-    return IKSolver(arm)
 
 
 def served(p0=P0, v0=V0, t_end=1.5):

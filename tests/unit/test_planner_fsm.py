@@ -1,10 +1,8 @@
 """The four-stage machine: transitions from synthetic situations, and from served-ball tracks through PlannerCore."""
 
 import numpy as np
-import pytest
 
 from interfaces.messages import JointTrajectory
-from services.arm_model import load_arm_model
 from services.planner import ball_model as bm
 from services.planner.config import PlannerConfig
 from services.planner.core import PlannerCore, StatusReport
@@ -111,11 +109,6 @@ def test_too_late_gives_the_ball_up():
 
 
 # -- through PlannerCore, with served-ball tracks ------------------------------------------------
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
-
-
 def served_track(p0=P0, v0=V0, t_end=1.6):
     """Observations (stamp_ns, p_WB) at 60 Hz of a ball flown by the planner's own ball model."""
     tr = bm.predict_trajectory(p0, v0, 0.0, t_end, 1.0 / 60.0)

@@ -5,20 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from services.arm_model import load_arm_model
 from services.planner.ik import IKConfig, IKSolver, hit_joint_velocity, normal_basis
 
 Q_COMFORT = np.array((1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3))
-
-
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
-
-
-@pytest.fixture(scope="module")
-def ik(arm):
-    return IKSolver(arm)
 
 
 def angle(a, b):

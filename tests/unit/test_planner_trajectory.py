@@ -6,17 +6,11 @@ import pytest
 
 from interfaces.messages import JointTrajectory
 from interfaces.trajectory import evaluate, quintic_segment
-from services.arm_model import load_arm_model
 from services.planner.trajectory_planner import JointState, TrajectoryChecks, TrajectoryPlanner, state_at
 
 Q_COMFORT = np.array((1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3))
 Q_PREP = np.array((1.06, -0.32, -0.15, 1.91, -1.68, -0.13, 0.37))
 T0 = 1_000_000_000_000  # absolute times far from zero, as on a wall clock
-
-
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
 
 
 @pytest.fixture(scope="module")

@@ -32,11 +32,6 @@ def mj():
     return m, mujoco.MjData(m)
 
 
-@pytest.fixture(scope="module")
-def arm():
-    return load_arm_model()
-
-
 def random_q(arm, rng):
     return rng.uniform(arm.q_min + 0.05, arm.q_max - 0.05)
 
