@@ -59,13 +59,14 @@ def main() -> None:
                 procs.procs[name].wait(10)
     periods_ms = np.diff(np.array(arrivals)) / 1e6
     ticks = after.get("tt_sim_wam_state_out", 0) - before.get("tt_sim_wam_state_out", 0)
-    missed = after.get("realtime_ticks_without_new_torque", 0) - before.get("realtime_ticks_without_new_torque", 0)
+    missed = after.get("realtime_deadline_misses", 0) - before.get("realtime_deadline_misses", 0)
     late = after.get("realtime_ticks_late", 0) - before.get("realtime_ticks_late", 0)
     print(f"driver loop, realtime, cameras {'on' if args.render else 'off'}, {args.seconds:.0f} s wall")
     print(f"  rate            {len(arrivals) / args.seconds:.1f} Hz (target 500)")
     print(f"  period          median {np.median(periods_ms):.3f} ms, p99 {np.percentile(periods_ms, 99):.3f} ms, "
           f"max {periods_ms.max():.1f} ms")
-    print(f"  deadline misses {missed} of {ticks} ticks ({100 * missed / max(ticks, 1):.2f} %) had no new torque")
+    print(f"  deadline misses {missed} of {ticks} ticks ({100 * missed / max(ticks, 1):.2f} %) had no answer "
+          "to the tick before")
     print(f"  late sim ticks  {late} ({100 * late / max(ticks, 1):.2f} %) behind the wall clock")
 
 

@@ -189,7 +189,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
             with collector.lock:
                 decided = [b for b in collector.decided if collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
-                    sim0, wall0 = collector.sim_ns, time.monotonic()
+                    sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
                 if probes and collector.probes_done():
                     for sub in probes:
                         sub.undeclare()
@@ -206,6 +206,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                 break
             time.sleep(0.05)
         wall = time.monotonic() - wall0
+        cpu_s = {name: used - cpu0_s.get(name, 0.0) for name, used in stack.cpu_seconds().items()}
         counters = {}
         for name in ("sim_bridge", "wam_driver", "vision", "planner"):
             try:
@@ -216,13 +217,19 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
             sim_s = (collector.sim_ns - sim0) / 1e9
             records = [collector.records[b] for b in collector.decided]
             ticks = counters["sim_bridge"].get("tt_sim_wam_state_out", 0)
-            missed = counters["sim_bridge"].get("realtime_ticks_without_new_torque", 0)
+            sim_counters = counters["sim_bridge"]
             extra_meta = {"sim_time_s": sim_s, "wall_time_s": wall, "real_time_factor": sim_s / wall,
                           "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started,
                           "hop_latency_window_sim_s": probes_sim_s or sim_s,
+                          # CPU each process used from the first tick to the last ball [s]
+                          "cpu_s": cpu_s, "cores": os.cpu_count(),
                           "counters": counters,
-                          "realtime": {"ticks": ticks, "ticks_without_new_torque": missed,
-                                       "late_ticks": counters["sim_bridge"].get("realtime_ticks_late", 0),
+                          # the driver's deadline: the answer to tick k - torque_delay_ticks by the end of tick k
+                          "realtime": {"ticks": ticks,
+                                       "driver_deadline_misses": sim_counters.get("realtime_deadline_misses", 0),
+                                       "late_ticks": sim_counters.get("realtime_ticks_late", 0),
+                                       "slips": sim_counters.get("realtime_slips", 0),
+                                       "slipped_s": sim_counters.get("realtime_slipped_us", 0) / 1e6,
                                        "driver_stale_state_recoveries":
                                            counters["wam_driver"].get("stale_state_recoveries", 0)}
                           if args.mode == "realtime" else None,

@@ -1,9 +1,11 @@
 """Zenoh sessions for the stack: one place that turns a deployment's [bus] table into a zenoh.Config.
 
-Default on one machine: loopback only, multicast scouting off, explicit endpoints. Every service is a
-client of the local router that `tt up` starts (peers connected to a router without multicast did not
-reach each other in zenoh 1.10, and the router costs one loopback hop). For several hosts the same table
-names the remote router, and `user`/`password` authenticate
+Default on one machine: loopback only, multicast scouting off, explicit endpoints, and every process a
+peer that also listens on a free loopback port (configs/sim.toml): the router that `tt up` starts
+introduces the peers, and they then talk directly, without the router's hop. In realtime that matters:
+a router on the normal scheduler behind the realtime-priority services delayed the 500 Hz arm states by
+15 ms and more. (A client of the router is the other choice, `mode = "client"`, with no `listen`.) For
+several hosts the same table names the remote router, and `user`/`password` authenticate
 to it when the router enforces credentials (see `router_config`).
 """
 

@@ -10,7 +10,7 @@ from typing import Any
 from runtime.bus import BusConfig
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
-SECTIONS = ("bus", "router", "sim_bridge", "wam_driver", "vision", "planner", "up", "bench")
+SECTIONS = ("bus", "router", "sim_bridge", "wam_driver", "vision", "planner", "up", "bench", "scheduling")
 
 
 class ConfigError(ValueError):
@@ -49,6 +49,33 @@ def build(doc: dict[str, Any], name: str, factory: Any) -> Any:
         return factory(section(doc, name))
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"{doc['_path']}: {exc}") from exc
+
+
+SERVICES = ("sim_bridge", "wam_driver", "vision", "planner")
+#: Linux SCHED_FIFO priorities (1-99) a service may ask for.
+PRIORITY_RANGE = (1, 99)
+
+
+def realtime_priority(doc: dict[str, Any], service: str) -> int:
+    """The [scheduling] table's realtime priority for `service` in realtime runs (0: the normal scheduler).
+
+    `[scheduling] realtime_priority = { wam_driver = 50, ... }`: on a loaded machine the 500 Hz loop must
+    not wait behind rendering and planning for a core; a real robot's control loop runs the same way.
+    """
+    table = section(doc, "scheduling")
+    unknown = sorted(set(table) - {"realtime_priority"})
+    if unknown:
+        raise ConfigError(f"{doc['_path']}: [scheduling]: unknown key(s) {unknown}; known: ['realtime_priority']")
+    priorities = table.get("realtime_priority", {})
+    if not isinstance(priorities, dict) or sorted(set(priorities) - set(SERVICES)):
+        raise ConfigError(f"{doc['_path']}: scheduling.realtime_priority: expected a table of service = priority "
+                          f"for services {list(SERVICES)}, got {priorities!r}")
+    value = priorities.get(service, 0)
+    lo, hi = PRIORITY_RANGE
+    if isinstance(value, bool) or not isinstance(value, int) or not (value == 0 or lo <= value <= hi):
+        raise ConfigError(f"{doc['_path']}: scheduling.realtime_priority.{service}: expected 0 or an integer "
+                          f"in [{lo}, {hi}], got {value!r}")
+    return value
 
 
 RUN_MODES = ("realtime", "lockstep")

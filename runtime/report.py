@@ -184,6 +184,11 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
              f"interval {100 * lo:.1f}-{100 * hi:.1f} % (the paper: 73 %)",
              f"- sim time {s.get('sim_time_s', 0):.1f} s in {s.get('wall_time_s', 0):.1f} s wall: real-time factor "
              f"{s.get('real_time_factor', 0):.2f}"]
+    if s.get("cpu_s") and s.get("wall_time_s"):
+        wall, cores = s["wall_time_s"], s.get("cores") or 1
+        per = ", ".join(f"{name} {used:.0f} s ({100 * used / wall:.0f} %)" for name, used in s["cpu_s"].items())
+        lines.append(f"- CPU over the run (share of one core): {per}; all together "
+                     f"{100 * sum(s['cpu_s'].values()) / (wall * cores):.0f} % of the machine's {cores} cores")
     le = s["landing_error_to_target_m"]
     if le["median"] is not None:
         lines.append(f"- landing point to target: median {100 * le['median']:.1f} cm, p95 {100 * le['p95']:.1f} cm "

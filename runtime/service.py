@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -192,6 +193,17 @@ def query_counters(session: zenoh.Session, service: str, timeout_s: float = 2.0)
     raise TimeoutError(f"no reply from service {service!r} within {timeout_s} s")
 
 
+def set_thread_priority(priority: int) -> str | None:
+    """Put the calling thread (and the threads it starts from now on) on Linux's SCHED_FIFO scheduler at
+    `priority`, or back on the normal one with 0. Returns why the OS refused, or None."""
+    policy = os.SCHED_FIFO if priority > 0 else os.SCHED_OTHER
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
 def run_node(name: str, description: str, argv: list[str] | None,
              make_config: Callable[..., Any],
              make_node: Callable[[Any, Service, bool], Any],
@@ -214,6 +226,7 @@ def run_node(name: str, description: str, argv: list[str] | None,
         bus_config,
         is_lockstep,
         load_deployment,
+        realtime_priority,
     )
 
     parser = argparse.ArgumentParser(prog=f"python -m {name}", description=description)
@@ -229,10 +242,16 @@ def run_node(name: str, description: str, argv: list[str] | None,
         bus = bus_from_arguments(bus_config(doc), args)
         config = make_config(doc, args) if add_arguments is not None else make_config(doc)
         lockstep = is_lockstep(doc, args.run_mode)
+        priority = realtime_priority(doc, service_name)
     except ConfigError as exc:
         print(f"{service_name}: {exc}", file=sys.stderr)
         return 2
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: where is a stuck service?
+    log = make_logger(service_name)
+    if not lockstep and priority > 0:  # before the session: the bus threads inherit the priority
+        refusal = set_thread_priority(priority)
+        log.log(logging.WARNING if refusal else logging.INFO, f"realtime priority {priority}: "
+                + (f"refused ({refusal}); running on the normal scheduler" if refusal else "on"))
     service = Service(service_name, bus)
     service.install_signal_handlers()
     try:

@@ -88,6 +88,18 @@ class Stack:
         for line in proc.stdout:
             self.say(name, line.rstrip())
 
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time each running process has used so far (user + system) [s], from /proc (Linux)."""
+        tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
+        used = {}
+        for name, proc in self.procs.items():
+            try:
+                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue  # exited, or not Linux
+            used[name] = (int(fields[11]) + int(fields[12])) * tick_s  # utime, stime (stat fields 14, 15)
+        return used
+
     def dead(self) -> tuple[str, int] | None:
         for name, proc in self.procs.items():
             code = proc.poll()

@@ -36,6 +36,12 @@ TABLE_HALF_X, TABLE_HALF_Y, TABLE_THICKNESS = 0.7625, 1.37, 0.025  # [m]
 NET_HALF_X, NET_HEIGHT = 0.915, 0.1525  # [m]
 FLOOR_Z = -0.76  # [m]
 PROTOCOLS = ("playable", "whole_court")
+#: A solve's rollouts fly this far past the aimed touch-down time [s]: the aim is judged at that time, and
+#: the net crossing lies before it (the ball only ever moves toward -y).
+FLY_PAST_TARGET_S = 0.01
+#: plane_pass first flies this long after the bounce [s] and the full 1.5 s only if the ball is not past
+#: the plane by then: the answer is the same (the integration does not depend on where it stops).
+PLANE_PASS_FIRST_S = 0.6
 
 
 @dataclass(frozen=True)
@@ -102,14 +108,22 @@ class Launcher:
         self._rng = rng
         spec = mujoco.MjSpec.from_file(str(scene_path))
         # Free flight only (drag, Magnus): the arm plays no part before the first bounce, and without
-        # contacts a poor first guess (through the net or onto the launcher's side) stays smooth.
-        spec.delete(spec.body("wam_base"))
+        # contacts a poor first guess (through the net or onto the launcher's side) stays smooth. Bodies and
+        # geoms the ball cannot touch go too: they do not change its flight, and each rollout step is
+        # cheaper without them (a playable serve takes some 75 rollouts).
+        for camera in list(spec.cameras):
+            spec.delete(camera)
+        for body in ("wam_base", "launcher", "camera_target", "spectator_target"):
+            spec.delete(spec.body(body))
+        spec.delete(spec.geom("floor"))
         for pair in list(spec.pairs):
             if pair.name != "ball_table":
                 spec.delete(pair)
         self._table_model = spec.compile()  # the ball and the table: where the ball goes after its bounce
         spec.delete(spec.pair("ball_table"))
+        spec.delete(spec.body("table"))
         self._model = spec.compile()
+        self._model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT  # nothing to touch in free flight
         for model in (self._model, self._table_model):
             set_ball_aerodynamics(model, magnus)
         self._data = mujoco.MjData(self._model)
@@ -137,7 +151,10 @@ class Launcher:
         None when it bounces on the table a second time first, or never gets there within 1.5 s of the bounce.
         """
         m, d = self._table_model, self._table_data
-        traj = _rollout(m, d, np.array(state.p_WB), np.array(state.v_WB), np.array(state.w_WB), flight_time + 1.5)
+        p0, v0, w0 = np.array(state.p_WB), np.array(state.v_WB), np.array(state.w_WB)
+        traj = _rollout(m, d, p0, v0, w0, flight_time + PLANE_PASS_FIRST_S)
+        if traj[-1, 2] > self.config.pass_plane_y:
+            traj = _rollout(m, d, p0, v0, w0, flight_time + 1.5)
         t, x, y, z = traj.T
         over_table = (np.abs(x) < TABLE_HALF_X) & (np.abs(y) < TABLE_HALF_Y)
         falling = np.diff(z) < 0.0
@@ -169,7 +186,7 @@ class Launcher:
             nonlocal aim_offset
             for _ in range(c.max_iterations):
                 v = _ballistic_velocity(p0, target + aim_offset, T)
-                traj = self._fly(p0, v, T + 0.3)
+                traj = self._fly(p0, v, T + FLY_PAST_TARGET_S)
                 miss = _position_at(traj, T) - target
                 if np.max(np.abs(miss)) < 0.25 * c.tolerance:
                     break

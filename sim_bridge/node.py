@@ -1,12 +1,17 @@
 """The sim_bridge process: SimWorld on the bus, in realtime or lockstep.
 
-Every control tick k at sim time t_k it publishes the clock and the arm state (seq k), then applies a
-torque and steps: in **realtime** the latest torque received (zero before the first), paced to the wall
-clock, with the arm's brakes on before the first torque and when torques stop for 50 ms; in **lockstep**
-exactly the JointTorque that answers tick k - torque_delay_ticks (default 1: the command transport delay
-that realtime has too), waiting for it. Frames rendered during
-the step go out as CameraFrames; referee outcomes, ball truth every tick, calibrations at start and at
-1 Hz of sim time.
+Every control tick k at sim time t_k it publishes the clock and the arm state (seq k), then applies the
+JointTorque that answers tick k - torque_delay_ticks (default 1: a tick of command transport delay) for one
+control period and steps. In **lockstep** it waits for that answer. In **realtime** it is paced to the wall
+clock: it publishes tick k at wall time t_k, steps only at the end of the tick's wall window (t_{k+1} less
+STEP_LEAD_NS) so that the driver has the whole window to answer, and applies the newest answer to a tick
+<= k - torque_delay_ticks; when the answer to k - torque_delay_ticks itself has not come, that is a
+driver deadline miss (counter `realtime_deadline_misses`). The arm's brakes are on before the first
+torque and when torques stop for 50 ms. When the loop falls more than SLIP_AFTER_NS behind the wall
+clock (the machine stalled it), sim time slips instead of racing through the missed ticks, which the
+driver could not answer (counters `realtime_slips`, `realtime_slipped_us`). Frames rendered during the
+step go out as CameraFrames; referee outcomes, ball truth every tick, calibrations at start and at 1 Hz
+of sim time.
 
 Lockstep barrier for the planner (docs/interfaces.md, "Lockstep"): a frame set captured at t_f is meant
 to act on the arm from t_f + decision_latency at the earliest (vision, planning and transport time put
@@ -45,7 +50,7 @@ from interfaces.messages import (
 )
 from runtime.bus import config_from_table
 from runtime.deployment import build
-from runtime.service import Service, run_node
+from runtime.service import Service, run_node, set_thread_priority
 
 if TYPE_CHECKING:
     from sim_bridge.launcher import Aim, BallState, Launcher
@@ -56,6 +61,11 @@ PARTICIPANTS = ("wam_driver", "planner")
 CALIBRATION_PERIOD_NS = 1_000_000_000
 #: Realtime: with no torque for this long the simulated arm's brakes engage [ns].
 BRAKE_AFTER_NS = 50_000_000
+#: Realtime: a tick is stepped this long before the end of its wall window [ns] (a step and its
+#: messages take about 0.1-0.3 ms), so that the next tick goes out on time.
+STEP_LEAD_NS = 300_000
+#: Realtime: further behind the wall clock than this, sim time slips instead of catching up [ns].
+SLIP_AFTER_NS = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -126,8 +136,6 @@ class _Inbox:
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.torques: dict[int, np.ndarray | None] = {}  # tick seq -> torque, None for the brakes
-        self.latest_torque: np.ndarray | None = None
-        self.latest_torque_received = False
         self.answered_obs_seq = -1
         self.trajectory_seq_by_obs: deque[tuple[int, int | None]] = deque()
         self.serves: deque[ServeCommand] = deque()
@@ -136,9 +144,21 @@ class _Inbox:
         tau = None if msg.brake else np.asarray(msg.tau)
         with self.cond:
             self.torques[msg.seq] = tau
-            self.latest_torque = tau
-            self.latest_torque_received = True
             self.cond.notify_all()
+
+    def take_answer(self, seq: int) -> tuple[int, np.ndarray | None] | None:
+        """Realtime: the newest answer to a tick <= seq, as (tick, torque); answers to older ticks are
+        dropped. None when there is none."""
+        with self.cond:
+            done = [k for k in self.torques if k <= seq]
+            if not done:
+                return None
+            newest = max(done)
+            tau = self.torques[newest]
+            for k in done:
+                del self.torques[k]
+            self.torques[newest] = tau  # kept: it stays in force until a newer answer comes
+            return newest, tau
 
     def on_planner_status(self, _key: str, msg: PlannerStatus) -> None:
         if msg.obs_seq is None:
@@ -155,21 +175,28 @@ class _Inbox:
 
 
 class _NextDraw:
-    """The launcher's next serve, drawn in a worker thread while the world steps.
+    """The launcher's next serves, drawn in a worker thread while the world steps.
 
-    A playable serve takes about 0.3 s of launch solves (most draws are rejected); MuJoCo's rollout
-    releases the GIL, so drawing ahead keeps that off the tick loop. Draws are taken in the order they are
-    made, from the one seeded generator, so the serves are the same as drawing on demand.
+    A playable serve takes about 0.15 s of launch solves (most draws are rejected), some many times that;
+    MuJoCo's rollout releases the GIL, so drawing ahead keeps that off the tick loop. `AHEAD` serves are
+    kept ready: in realtime the worker runs on the normal scheduler behind the realtime services, and a
+    serve that is not ready stalls the ticks. Draws are taken in the order they are made, from the one
+    seeded generator, so the serves are the same as drawing on demand.
     """
+
+    AHEAD = 3
 
     def __init__(self, launcher: Launcher) -> None:
         self._launcher = launcher
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="launcher")
-        self._next: Future[tuple[BallState, Aim]] = self._pool.submit(launcher.draw)
+        # normal scheduling: a realtime-priority bridge must not let its draws delay the ticks
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="launcher", initializer=set_thread_priority,
+                                        initargs=(0,))
+        self._next: deque[Future[tuple[BallState, Aim]]] = deque(
+            self._pool.submit(launcher.draw) for _ in range(self.AHEAD))
 
     def take(self) -> tuple[BallState, Aim]:
-        drawn = self._next.result()
-        self._next = self._pool.submit(self._launcher.draw)
+        drawn = self._next.popleft().result()
+        self._next.append(self._pool.submit(self._launcher.draw))
         return drawn
 
     def close(self) -> None:
@@ -211,9 +238,9 @@ class SimBridge:
         self._render_thread = threading.Thread(target=self._render_loop, name="render", daemon=True)
         self._trajectory_seq: int | None = None
         self._next_calibration_ns = 0
-        self._last_torque_ns = 0
+        self._answered_tick = -1  # realtime: the tick whose answer is in force
+        self._answered_ns = 0  # realtime: sim time at which that answer was first applied
         self.ticks = 0
-        self.realtime_lag_ns = 0  #: how far behind the wall clock the loop ended (realtime)
 
     # ---- the loop --------------------------------------------------------------------------------------
     def run(self) -> None:
@@ -225,7 +252,7 @@ class SimBridge:
         self.service.ready(mode=cfg.mode, seed=cfg.seed, cameras=",".join(self.world.config.cameras.names))
         if lockstep:
             self._wait_for_participants()  # publishes the calibrations: vision waits for them to start
-        wall_start = time.monotonic_ns()
+        self._wall_start_ns = time.monotonic_ns()  # realtime: wall time of sim time 0 (moves when time slips)
         while not self.service.stopping.is_set():
             t_k = self.world.time_ns
             if end_ns is not None and t_k >= end_ns:
@@ -240,40 +267,53 @@ class SimBridge:
             arm = self.world.arm_state()
             self._pub_state.put(ArmState(stamp_ns=t_k, seq=self.ticks, q=arm.q, qd=arm.qd, tau_applied=arm.tau,
                                          trajectory_seq=self._trajectory_seq if lockstep else None))
+            answered = self.ticks - cfg.torque_delay_ticks
             if lockstep and "wam_driver" in cfg.wait_for:
-                answered = self.ticks - cfg.torque_delay_ticks
                 tau = self._wait_for_torque(answered) if answered >= 0 else None  # brakes until the first
             else:
-                tau = self._latest_torque(t_k)
+                if not lockstep:
+                    self._sleep_until(t_k + self.world.config.control_period_ns - STEP_LEAD_NS)
+                tau = self._realtime_torque(answered, t_k)
             result = self.world.step(tau)
             self.ticks += 1
             self._publish_step(result)
             if not lockstep:
-                ahead_ns = wall_start + self.world.time_ns - time.monotonic_ns()
-                if ahead_ns > 0:
-                    time.sleep(ahead_ns / 1e9)
-                else:
-                    self.realtime_lag_ns = -ahead_ns
-                    self.service.count("realtime_ticks_late")
+                self._keep_pace(self.world.time_ns)
         if self._render_thread.is_alive():
             self._snapshots.put(None)
             self._render_thread.join(5.0)
         self._next_draw.close()
         self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
 
-    def _latest_torque(self, t_k: int) -> np.ndarray | None:
-        """Realtime: the latest torque, or None (the arm's brakes) before the first one and when torques
-        have stopped for BRAKE_AFTER_NS: the simulated WAM idles like the real one when nobody commands it."""
-        with self.inbox.cond:
-            if self.inbox.latest_torque_received:
-                self.inbox.latest_torque_received = False
-                self._last_torque_ns = t_k
-            elif self.inbox.latest_torque is not None:
-                self.service.count("realtime_ticks_without_new_torque")  # the driver missed this tick
-            tau = self.inbox.latest_torque
-        if tau is None or t_k - self._last_torque_ns > BRAKE_AFTER_NS:
+    def _sleep_until(self, t_ns: int) -> None:
+        """Realtime: wait for the wall time at which sim time t_ns is due."""
+        ahead_ns = self._wall_start_ns + t_ns - time.monotonic_ns()
+        if ahead_ns > 0:
+            time.sleep(ahead_ns / 1e9)
+
+    def _keep_pace(self, t_ns: int) -> None:
+        """Realtime, after a step to sim time t_ns: count a late tick, and let sim time slip when the loop is
+        so far behind that catching up would step many ticks the driver never saw."""
+        behind_ns = time.monotonic_ns() - (self._wall_start_ns + t_ns)
+        if behind_ns > 0:
+            self.service.count("realtime_ticks_late")
+        if behind_ns > SLIP_AFTER_NS:
+            self._wall_start_ns += behind_ns
+            self.service.count("realtime_slips")
+            self.service.count("realtime_slipped_us", behind_ns // 1000)
+
+    def _realtime_torque(self, answered: int, t_k: int) -> np.ndarray | None:
+        """Realtime: the newest torque answering a tick <= `answered`, or None (the arm's brakes) before the
+        first one and when torques have stopped for BRAKE_AFTER_NS: the simulated WAM idles like the real
+        one when nobody commands it."""
+        answer = self.inbox.take_answer(answered)
+        if answer is not None and answer[0] > self._answered_tick:
+            self._answered_tick, self._answered_ns = answer[0], t_k
+        if self._answered_tick >= 0 and self._answered_tick < answered:
+            self.service.count("realtime_deadline_misses")  # the answer to tick `answered` is not here
+        if answer is None or answer[1] is None or t_k - self._answered_ns > BRAKE_AFTER_NS:
             return None  # brakes: none yet, the driver asked for them, or it went quiet
-        return tau
+        return answer[1]
 
     def _serve_due(self, t_k: int) -> None:
         with self.inbox.cond:
@@ -299,6 +339,7 @@ class SimBridge:
     def _render_loop(self) -> None:
         from sim_bridge.world import CameraRenderer
 
+        set_thread_priority(0)  # frames are not worth a late tick; GL's own threads start from here
         renderer = CameraRenderer(self.world.model, self.world.config.cameras)
         try:
             while (snapshot := self._snapshots.get()) is not None:

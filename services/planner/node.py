@@ -13,6 +13,7 @@ used (at rest, after its hold), since the first trajectory must splice onto what
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 import time
@@ -40,12 +41,23 @@ class PlannerNodeConfig:
     seed: int = 0  #: seed of the goal draws
     model_path: str = str(DEFAULT_WAM_MJCF)  #: arm MJCF (by path: no sim_bridge in the lab)
     arm_state_timeout_s: float = 10.0  #: lockstep: wait this long for the driver's state of a frame's tick
+    #: Realtime: trajectories start >= observation stamp + this instead of latency_ns (0: latency_ns) [ns].
+    #: Rendering, vision, planning and transport take real time there, and a trajectory that reaches the
+    #: driver after its start is spliced late, off the plan it was made for, so the driver refuses it.
+    realtime_latency_ns: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.realtime_latency_ns, bool) or not isinstance(self.realtime_latency_ns, int) \
+                or not 0 <= self.realtime_latency_ns <= 500_000_000:
+            raise ValueError(f"planner.realtime_latency_ns: expected an integer in [0, 500 ms], "
+                             f"got {self.realtime_latency_ns!r}")
 
 
 def split_config(table: dict[str, Any]) -> tuple[PlannerNodeConfig, PlannerConfig]:
     """The [planner] table holds the node's own keys and the core's PlannerConfig keys."""
     table = dict(table)
-    node_keys = {k: table.pop(k) for k in ("seed", "model_path", "arm_state_timeout_s") if k in table}
+    node_keys = {k: table.pop(k) for k in ("seed", "model_path", "arm_state_timeout_s", "realtime_latency_ns")
+                 if k in table}
     return PlannerNodeConfig(**node_keys), PlannerConfig.from_toml(table)
 
 
@@ -66,6 +78,8 @@ class PlannerNode:
         self.node_config = node_config
         self.service = service
         self.lockstep = lockstep
+        if not lockstep and node_config.realtime_latency_ns > 0:
+            config = dataclasses.replace(config, latency_ns=node_config.realtime_latency_ns)
         self.core = PlannerCore(config, load_arm_model(node_config.model_path),
                                 np.random.default_rng(node_config.seed))
         self._observations: queue.Queue[BallObservation] = queue.Queue()

@@ -64,3 +64,63 @@ def test_a_process_with_a_bad_config_stops_before_it_starts(tmp_path, module):
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert str(path) in proc.stderr
     assert "ready" not in proc.stdout + proc.stderr
+
+
+def test_realtime_priorities_come_from_the_scheduling_table(tmp_path):
+    from runtime.deployment import realtime_priority
+
+    path = tmp_path / "sched.toml"
+    path.write_text("[scheduling]\nrealtime_priority = { wam_driver = 50, sim_bridge = 40 }\n")
+    doc = load_deployment(path)
+    assert realtime_priority(doc, "wam_driver") == 50
+    assert realtime_priority(doc, "sim_bridge") == 40
+    assert realtime_priority(doc, "planner") == 0  # not named: the normal scheduler
+
+
+@pytest.mark.parametrize("text,message", [
+    ("[scheduling]\nrealtime_priority = { wam_driver = 100 }\n", r"realtime_priority.wam_driver: expected 0 or"),
+    ("[scheduling]\nrealtime_priority = { wam_driver = true }\n", r"realtime_priority.wam_driver: expected 0 or"),
+    ("[scheduling]\nrealtime_priority = { driver = 50 }\n", "expected a table of service = priority"),
+    ("[scheduling]\npriority = 5\n", r"\[scheduling\]: unknown key\(s\) \['priority'\]"),
+])
+def test_a_bad_scheduling_table_is_refused_naming_the_key(tmp_path, text, message):
+    from runtime.deployment import realtime_priority
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message) as info:
+        realtime_priority(load_deployment(path), "wam_driver")
+    assert str(path) in str(info.value)
+
+
+def test_the_planner_uses_its_realtime_latency_only_in_realtime():
+    from services.planner.node import PlannerNodeConfig
+
+    node, core = split_config({"latency_ns": 24_000_000, "realtime_latency_ns": 80_000_000})
+    assert node.realtime_latency_ns == 80_000_000 and core.latency_ns == 24_000_000
+    with pytest.raises(ValueError, match="realtime_latency_ns"):
+        PlannerNodeConfig(realtime_latency_ns=-1)
+
+
+def test_tt_stack_reports_the_cpu_time_of_its_processes(tmp_path):
+    """`tt bench` reports each process's CPU time; it comes from /proc for the processes tt started."""
+    import subprocess
+    import sys
+    import time
+
+    from runtime.up import Stack
+
+    stack = Stack(tmp_path / "unused.toml", {})
+    busy = subprocess.Popen([sys.executable, "-c", "import time\nt = time.process_time()\n"
+                             "while time.process_time() - t < 0.5: pass\ntime.sleep(30)"])
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    stack.procs = {"busy": busy, "idle": idle}
+    try:
+        time.sleep(2.0)
+        used = stack.cpu_seconds()
+    finally:
+        for proc in (busy, idle):
+            proc.kill()
+            proc.wait()
+    assert used["busy"] >= 0.45  # it spun half a second
+    assert used["idle"] < used["busy"]

@@ -124,3 +124,26 @@ def test_a_protocol_nothing_passes_stops_with_a_clear_error():
 def test_bad_launcher_config_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         LauncherConfig(**kwargs)
+
+
+def test_the_short_first_flight_of_plane_pass_gives_the_full_flights_answer(monkeypatch):
+    """plane_pass flies 0.6 s past the bounce first and the full 1.5 s only when the ball is not past the
+    plane by then; the answer must be the one the full flight gives, for kept and rejected draws alike."""
+    import sim_bridge.launcher as launcher_module
+
+    launcher = Launcher(DEFAULT_SCENE, LauncherConfig(protocol="whole_court"), np.random.default_rng(5))
+    draws = [launcher.draw() for _ in range(12)]
+    short = [launcher.plane_pass(state, aim.flight_time) for state, aim in draws]
+    monkeypatch.setattr(launcher_module, "PLANE_PASS_FIRST_S", 1.5)
+    full = [launcher.plane_pass(state, aim.flight_time) for state, aim in draws]
+    assert short == full
+    assert any(p is None for p in full) and any(p is not None for p in full)  # both kinds were checked
+
+
+def test_the_free_flight_model_holds_only_the_ball():
+    """The solve's rollouts run in a model without the arm, the table or any contact: the ball's flight
+    before its bounce does not depend on them, and each of some 75 rollouts per serve is cheaper."""
+    launcher = Launcher(DEFAULT_SCENE, LauncherConfig(), np.random.default_rng(0))
+    free = launcher._model
+    assert free.nbody == 2 and free.ngeom == 1 and free.npair == 0  # the world and the ball
+    assert launcher._table_model.npair == 1  # the ball and the table top, for where it goes after the bounce

@@ -13,7 +13,7 @@
   <size memory="8M"/>
 
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numquads="1"/>
     <global offwidth="1280" offheight="720"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
     <map znear="0.01" zfar="50"/>
@@ -42,7 +42,7 @@
     <light name="ceiling_b" pos="1.5 1.0 3.5" dir="-0.3 -0.2 -1" directional="true" castshadow="false" diffuse="0.35 0.35 0.35"/>
 
     <!-- Step 11: floor 0.76 m below the playing surface. -->
-    <geom name="floor" type="plane" pos="0 0 -0.76" size="6 6 0.1" material="floor_mat"/>
+    <geom name="floor" type="plane" pos="0 0 -0.76" size="6 6 1" material="floor_mat"/>
 
     <!-- Step 12: ITTF table 2.74 x 1.525 m, top at z = 0; 2 cm white edge lines, 3 mm centre line. -->
     <body name="table">
