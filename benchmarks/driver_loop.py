@@ -1,7 +1,8 @@
 """Driver loop timing in realtime mode: router, sim_bridge (realtime, cameras off unless --render) and
 wam_driver as real processes on a free loopback port, the arm holding its posture. Reports the control
 rate, the median and p99 tick period as the driver's WamState arrives, the ticks on which sim_bridge had
-no new torque from the driver (deadline misses: the arm got the previous command), and late sim ticks.
+no answer from the driver to the tick before (deadline misses: the arm kept the older command), and late
+sim ticks.
 
     python benchmarks/driver_loop.py [--seconds 20] [--render]
 """
@@ -67,7 +68,7 @@ def main() -> None:
           f"max {periods_ms.max():.1f} ms")
     print(f"  deadline misses {missed} of {ticks} ticks ({100 * missed / max(ticks, 1):.2f} %) had no answer "
           "to the tick before")
-    print(f"  late sim ticks  {late} ({100 * late / max(ticks, 1):.2f} %) behind the wall clock")
+    print(f"  late sim ticks  {late} ({100 * late / max(ticks, 1):.2f} %) more than a tick behind the wall clock")
 
 
 if __name__ == "__main__":

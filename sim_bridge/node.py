@@ -83,7 +83,9 @@ class SimBridgeConfig:
     #: launcher draws: "playable" (the ball passes the virtual plane, sim_bridge/launcher.py) or "whole_court"
     serve_protocol: str = "playable"
     duration_s: float = 0.0  #: stop after this much sim time (0: run until stopped)
-    wait_for: tuple[str, ...] = ("wam_driver",)  #: lockstep: whose answers each tick waits for
+    #: Lockstep: whose answers each tick waits for. Realtime: whose answers the first automatic serve waits
+    #: for (the driver's torques, the planner's statuses), so that no ball is served to a stack still starting.
+    wait_for: tuple[str, ...] = ("wam_driver",)
     decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
     answer_timeout_s: float = 10.0  #: lockstep: wall time to wait for an answer before giving up
     startup_timeout_s: float = 120.0  #: lockstep: wall time for the participants to join the bus
@@ -240,6 +242,7 @@ class SimBridge:
         self._next_calibration_ns = 0
         self._answered_tick = -1  # realtime: the tick whose answer is in force
         self._answered_ns = 0  # realtime: sim time at which that answer was first applied
+        self._stack_answering = False  # realtime: every wait_for participant has answered (serves may begin)
         self.ticks = 0
 
     # ---- the loop --------------------------------------------------------------------------------------
@@ -295,7 +298,7 @@ class SimBridge:
         """Realtime, after a step to sim time t_ns: count a late tick, and let sim time slip when the loop is
         so far behind that catching up would step many ticks the driver never saw."""
         behind_ns = time.monotonic_ns() - (self._wall_start_ns + t_ns)
-        if behind_ns > 0:
+        if behind_ns > self.world.config.control_period_ns:  # the next tick goes out a whole period late
             self.service.count("realtime_ticks_late")
         if behind_ns > SLIP_AFTER_NS:
             self._wall_start_ns += behind_ns
@@ -329,12 +332,25 @@ class SimBridge:
             else:
                 self.world.serve(BallState(tuple(cmd.p0_WB), tuple(cmd.v0_WB), tuple(cmd.w0_WB)), ball_id=cmd.ball_id)
             self.service.info("serve", ball_id=cmd.ball_id, mode=cmd.mode)
+        if not self._stack_answering:
+            self._stack_answering = self._participants_answer()
+            if not self._stack_answering:
+                self.schedule.delay_first(t_k)
+            else:
+                self.service.info("the stack answers: serving", sim_time_s=f"{t_k / 1e9:.3f}")
         serve = self.schedule.due(t_k)
         if serve is not None:
             state, aim = (serve.state, None) if serve.state is not None else self._next_draw.take()
             ball_id, aim = self.world.serve(state, aim=aim)
             target = f"({aim.bounce_target_W[0]:+.2f}, {aim.bounce_target_W[1]:+.2f})" if aim else "replay"
             self.service.info("serve", ball_id=ball_id, target=target)
+
+    def _participants_answer(self) -> bool:
+        """Realtime: whether every `wait_for` participant has answered (lockstep waits for them anyway)."""
+        if self.config.mode == "lockstep":
+            return True
+        answered = {"wam_driver": self._answered_tick >= 0, "planner": self.inbox.answered_obs_seq >= 0}
+        return all(answered[who] for who in self.config.wait_for)
 
     def _render_loop(self) -> None:
         from sim_bridge.world import CameraRenderer

@@ -20,6 +20,7 @@ class ServeSchedule:
         if period_ns < 0 or first_ns < 0 or balls < 0:
             raise ValueError("serve schedule: period, first serve time and ball count must not be negative")
         self.period_ns = period_ns
+        self._first_ns = first_ns
         self._next_ns = first_ns
         self._states = states or []
         self.limit = balls or len(self._states)
@@ -28,6 +29,12 @@ class ServeSchedule:
     @property
     def finished(self) -> bool:
         return self.period_ns == 0 or (self.limit > 0 and self.served >= self.limit)
+
+    def delay_first(self, t_ns: int) -> None:
+        """Before the first serve: let it come `first_ns` after t_ns [ns] instead (sim_bridge in realtime,
+        while the rest of the stack is not answering yet: a ball served then is lost to a startup)."""
+        if self.served == 0:
+            self._next_ns = t_ns + self._first_ns
 
     def due(self, t_ns: int) -> Serve | None:
         """The serve to make at sim time t_ns [ns], if one is due."""

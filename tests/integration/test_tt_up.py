@@ -20,6 +20,7 @@ CONFIG = """
 mode = "realtime"
 render = false
 serve_period_s = 1.0
+wait_for = []   # alone: serve without waiting for a driver's and a planner's answers
 
 [up]
 services = ["sim_bridge"]
