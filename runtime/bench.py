@@ -26,7 +26,7 @@ from interfaces import keys
 from runtime.bus import BusConfig, open_session
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
 from runtime.inprocess import BallRecord, InProcessStack
-from runtime.report import summarize, write_results
+from runtime.report import summarize, timing_plots, write_results
 from runtime.service import query_counters
 from runtime.up import SERVICES, Stack
 from sim_bridge.node import SimBridgeConfig
@@ -57,6 +57,8 @@ class Collector:
         self.stroke: list[tuple[int, list[float]]] = []  # (t, q) from the driver
         self.stages: list[tuple[int, str]] = []  # (t_obs, stage)
         self._ball_in_play = 0
+        self.probing = True  #: the timing probes are declared (the observations outlive them)
+        self.progress: list[tuple[float, float]] = []  #: (wall [s], sim [s]) since the first tick, for the RTF plot
 
     def attach(self, session: Any) -> tuple[list[Any], list[Any]]:
         """Subscribe; returns (what the records need for the whole run, the timing probes).
@@ -68,8 +70,8 @@ class Collector:
             return [session.declare_subscriber(key, self._wrap(fn)) for key, fn in pairs]
 
         records = declare(((keys.SIM_OUTCOME, self._on_outcome), (keys.SIM_BALL_TRUTH, self._on_truth),
-                           (keys.PLANNER_STATUS, self._on_status)))
-        probes = declare(((keys.WAM_STATE, self._on_wam_state), (keys.VISION_BALL, self._on_observation),
+                           (keys.PLANNER_STATUS, self._on_status), (keys.VISION_BALL, self._on_observation)))
+        probes = declare(((keys.WAM_STATE, self._on_wam_state),
                           (keys.camera_frame_key("cam_left"), self._on_frame), (keys.SIM_WAM_STATE, self._on_tick),
                           (keys.SIM_WAM_TORQUE, self._on_torque)))
         return records, probes
@@ -114,7 +116,7 @@ class Collector:
         self.decided.append(m.ball_id)
 
     def _on_status(self, m, now):
-        if m.obs_seq is not None:
+        if m.obs_seq is not None and self.probing:
             self.arrivals["status"][m.obs_seq] = now
         self.stages.append((m.stamp_ns, m.stage))
         rec = self.records.get(self._ball_in_play)
@@ -129,7 +131,11 @@ class Collector:
         self.stroke.append((m.stamp_ns, list(m.q)))
 
     def _on_observation(self, m, now):
-        self.arrivals["observation"][m.seq] = now
+        if self.probing:
+            self.arrivals["observation"][m.seq] = now
+        rec = self.records.get(self._ball_in_play)
+        if rec is not None and not rec.outcome:
+            rec.observations.append((m.stamp_ns, None if m.p_WB is None else list(m.p_WB)))
 
     def _on_frame(self, m, now):
         self.arrivals["frame"][m.seq] = now
@@ -140,17 +146,21 @@ class Collector:
     def _on_torque(self, m, now):
         self.arrivals["torque"][m.seq] = now
 
-    def hop_latencies_ms(self) -> dict[str, dict[str, float]]:
-        """Wall time between a message and its answer, as seen by this listener [ms]."""
+    def hop_latency_samples_ms(self) -> dict[str, list[float]]:
+        """Wall time between a message and its answer, as seen by this listener [ms], every sample."""
         out = {}
         for name, a, b in (("driver: arm state -> torque", "tick", "torque"),
                            ("vision: frame -> observation", "frame", "observation"),
                            ("planner: observation -> status", "observation", "status")):
-            d = [self.arrivals[b][s] - t for s, t in self.arrivals[a].items() if s in self.arrivals[b]]
+            d = [(self.arrivals[b][s] - t) / 1e6 for s, t in self.arrivals[a].items() if s in self.arrivals[b]]
             if d:
-                d = np.array(d) / 1e6
-                out[name] = {"median": float(np.median(d)), "p99": float(np.percentile(d, 99)), "n": len(d)}
+                out[name] = d
         return out
+
+    def hop_latencies_ms(self) -> dict[str, dict[str, float]]:
+        """Median and p99 of `hop_latency_samples_ms` [ms]."""
+        return {name: {"median": float(np.median(d)), "p99": float(np.percentile(d, 99)), "n": len(d)}
+                for name, d in self.hop_latency_samples_ms().items()}
 
 
 def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallRecord], dict[str, Any]]:
@@ -190,10 +200,14 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                 decided = [b for b in collector.decided if collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
                     sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
+                if sim0 is not None and (not collector.progress or
+                                         time.monotonic() - wall0 >= collector.progress[-1][0] + 0.5):
+                    collector.progress.append((time.monotonic() - wall0, (collector.sim_ns - sim0) / 1e9))
                 if probes and collector.probes_done():
                     for sub in probes:
                         sub.undeclare()
                     probes = []
+                    collector.probing = False
                     probes_sim_s = (collector.sim_ns - sim0) / 1e9
                 new = decided[shown:]
                 rows = [(b, collector.records[b].outcome) for b in new]
@@ -220,6 +234,8 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
             sim_counters = counters["sim_bridge"]
             extra_meta = {"sim_time_s": sim_s, "wall_time_s": wall, "real_time_factor": sim_s / wall,
                           "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started,
+                          "hop_latency_samples_ms": collector.hop_latency_samples_ms(),
+                          "progress_wall_sim_s": list(collector.progress),
                           "hop_latency_window_sim_s": probes_sim_s or sim_s,
                           # CPU each process used from the first tick to the last ball [s]
                           "cpu_s": cpu_s, "cores": os.cpu_count(),
@@ -363,8 +379,9 @@ def main(argv: list[str] | None = None) -> int:
                  "inprocess": args.inprocess, "serves_file": str(args.serves) if served else None,
                  "serve_protocol": None if served else (args.serve_protocol or doc.get("sim_bridge", {}).get(
                      "serve_protocol", SimBridgeConfig.serve_protocol))})
+    timing = timing_plots(args.out, meta.pop("hop_latency_samples_ms", None), meta.pop("progress_wall_sim_s", None))
     summary = summarize(records, meta)
-    write_results(args.out, records, summary, stroke_plot(args.out, records, stroke))
+    write_results(args.out, records, summary, {**stroke_plot(args.out, records, stroke), **timing})
     lo, hi = summary["return_rate_wilson95"]
     print(f"\nreturn rate {100 * summary['return_rate']:.1f} % ({summary['returned']}/{summary['balls']}), "
           f"95 % Wilson {100 * lo:.1f}-{100 * hi:.1f} %; outcomes {summary['outcomes']}")

@@ -58,6 +58,9 @@ class BallRecord:
     goal_net_z: float | None = None
     predictions: list[tuple[int, list[float], int]] = field(default_factory=list)  #: (t_obs, p_WH, t_hit)
     truth: list[tuple[int, list[float]]] = field(default_factory=list)  #: (t, p_WB) ball ground truth
+    #: (t_f, p_WB or None) what the planner was told while the ball was in play: vision's observations (or
+    #: the noisy truth with --ball-source truth)
+    observations: list[tuple[int, list[float] | None]] = field(default_factory=list)
 
 
 @dataclass
@@ -174,6 +177,9 @@ class InProcessStack:
             p_true = snapshot.p_WB
             seen = SEEN_REGION_Y[0] < p_true[1] < SEEN_REGION_Y[1]
             p = p_true + self._noise.normal(0.0, self.noise_std_m, 3) if seen else None
+        ball = self.world.ball_truth()
+        if ball.in_play and ball.ball_id in self.records:
+            self.records[ball.ball_id].observations.append((t_f, None if p is None else np.asarray(p).tolist()))
         # the driver's desired posture at the last tick at or before t_f, as the planner node picks it
         state = next(((t, q) for t, q in reversed(self._desired) if t <= t_f), None)
         if state is not None:

@@ -66,6 +66,23 @@ def prediction_errors(records: list[Any]) -> list[tuple[float, float, float]]:
     return rows
 
 
+def vision_errors(records: list[Any]) -> list[tuple[float, float]]:
+    """(ball y_W [m], 3-D error [m]) of every observation of a ball in play against the ground truth at
+    its capture time (linear between the 2 ms truth samples)."""
+    rows = []
+    for rec in records:
+        seen = [(t, p) for t, p in rec.observations if p is not None]
+        if len(rec.truth) < 2 or not seen:
+            continue
+        t = np.array([s for s, _ in rec.truth], dtype=float)
+        p = np.array([q for _, q in rec.truth])
+        for t_f, p_obs in seen:
+            if t[0] <= t_f <= t[-1]:
+                p_true = np.array([np.interp(t_f, t, p[:, k]) for k in range(3)])
+                rows.append((float(p_true[1]), float(np.linalg.norm(np.asarray(p_obs) - p_true))))
+    return rows
+
+
 def summarize(records: list[Any], meta: dict[str, Any]) -> dict[str, Any]:
     counted = [r for r in records if r.outcome != "bad_serve"]
     n = len(counted)
@@ -92,7 +109,17 @@ def summarize(records: list[Any], meta: dict[str, Any]) -> dict[str, Any]:
                                       "p95": float(np.percentile(landing_errors, 95)) if landing_errors else None,
                                       "n": len(landing_errors)},
         "prediction_error_by_time_before_hit": table,
+        "vision_error_m": _vision_summary(counted),
     }
+
+
+def _vision_summary(records: list[Any]) -> dict[str, Any]:
+    errors = np.array([e for _, e in vision_errors(records)])
+    observed = sum(len(r.observations) for r in records)
+    seen = sum(p is not None for r in records for _, p in r.observations)
+    return {"median": float(np.median(errors)) if errors.size else None,
+            "p95": float(np.percentile(errors, 95)) if errors.size else None, "n": int(errors.size),
+            "observations_in_play": observed, "with_a_ball": seen}
 
 
 def write_results(out: Path, records: list[Any], summary: dict[str, Any], extra_plots: dict | None = None) -> None:
@@ -158,6 +185,61 @@ def _plots(out: Path, records: list[Any], summary: dict[str, Any]) -> dict[str, 
         a2.set_ylabel("hit time error [ms]")
         fig.suptitle("prediction of the virtual hitting point")
         plots["prediction error against time before the hit"] = _save(fig, out, "prediction.png")
+
+    vision = vision_errors([r for r in records if r.outcome != "bad_serve"])
+    if vision:
+        y, e = (1e3 * np.array(x) for x in zip(*vision, strict=True))
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
+        a1.hist(e, bins=60, range=(0.0, max(float(np.percentile(e, 99.5)), 1.0)))
+        a1.set_xlabel("3-D error [mm]")
+        a1.set_ylabel("observations")
+        a2.plot(y / 1e3, e, ".", ms=2)
+        a2.set_yscale("log")
+        a2.set_xlabel("ball y_W [m] (robot's end at -1.37)")
+        a2.set_ylabel("3-D error [mm]")
+        fig.suptitle(f"ball positions the planner got against ground truth ({len(e)} observations)")
+        plots["vision error"] = _save(fig, out, "vision.png")
+    return plots
+
+
+def timing_plots(out: Path, hop_samples_ms: dict[str, list[float]] | None,
+                 progress: list[tuple[float, float]] | None) -> dict[str, str]:
+    """Per-hop latency histograms and sim time against wall time (the real-time factor) of a multi-process
+    run; nothing for what was not measured."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plots = {}
+    out.mkdir(parents=True, exist_ok=True)
+    if hop_samples_ms:
+        fig, axes = plt.subplots(1, len(hop_samples_ms), figsize=(4 * len(hop_samples_ms), 3.2), squeeze=False)
+        for ax, (name, d) in zip(axes[0], hop_samples_ms.items(), strict=True):
+            d = np.maximum(np.asarray(d), 1e-3)
+            ax.hist(d, bins=np.logspace(-2, 2.5, 60))
+            ax.set_xscale("log")
+            ax.axvline(np.median(d), color="k", lw=1)
+            ax.axvline(np.percentile(d, 99), color="tab:red", lw=1)
+            ax.set_title(f"{name}\nmedian {np.median(d):.2f}, p99 {np.percentile(d, 99):.1f} ms", fontsize=9)
+            ax.set_xlabel("wall time [ms]")
+        plots["per-hop latency (black: median, red: p99)"] = _save(fig, out, "latency.png")
+    if progress and len(progress) > 2:
+        wall, sim = (np.array(x) for x in zip(*progress, strict=True))
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
+        a1.plot(wall, sim)
+        a1.plot(wall, wall, "k--", lw=0.8, label="real time")
+        a1.set_xlabel("wall time [s]")
+        a1.set_ylabel("sim time [s]")
+        a1.legend()
+        window = max(1, len(wall) // 50)
+        rtf = (sim[window:] - sim[:-window]) / np.maximum(wall[window:] - wall[:-window], 1e-9)
+        a2.plot(wall[window:], rtf)
+        a2.axhline(1.0, color="k", ls="--", lw=0.8)
+        a2.set_xlabel("wall time [s]")
+        a2.set_ylabel(f"real-time factor (over {window * 0.5:g} s)")
+        fig.suptitle(f"real-time factor {sim[-1] / wall[-1]:.2f} over the run")
+        plots["real-time factor"] = _save(fig, out, "rtf.png")
     return plots
 
 
@@ -193,6 +275,11 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
     if le["median"] is not None:
         lines.append(f"- landing point to target: median {100 * le['median']:.1f} cm, p95 {100 * le['p95']:.1f} cm "
                      f"({le['n']} returns)")
+    ve = s.get("vision_error_m") or {}
+    if ve.get("median") is not None:
+        lines.append(f"- ball position the planner got against ground truth: median {1e3 * ve['median']:.1f} mm, "
+                     f"p95 {1e3 * ve['p95']:.1f} mm; {ve['with_a_ball']} of {ve['observations_in_play']} "
+                     f"observations while a ball was in play had one")
     lines += ["", "## Outcomes", "", "| outcome | balls |", "| --- | --- |"]
     lines += [f"| {k} | {v} |" for k, v in s["outcomes"].items()]
     if s["prediction_error_by_time_before_hit"]:
