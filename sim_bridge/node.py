@@ -242,7 +242,8 @@ class SimBridge:
         self._next_calibration_ns = 0
         self._answered_tick = -1  # realtime: the tick whose answer is in force
         self._answered_ns = 0  # realtime: sim time at which that answer was first applied
-        self._stack_answering = False  # realtime: every wait_for participant has answered (serves may begin)
+        # every wait_for participant has answered, so serves may begin (lockstep: the barrier sees to it)
+        self._stack_answering = config.mode == "lockstep"
         self.ticks = 0
 
     # ---- the loop --------------------------------------------------------------------------------------
@@ -346,9 +347,7 @@ class SimBridge:
             self.service.info("serve", ball_id=ball_id, target=target)
 
     def _participants_answer(self) -> bool:
-        """Realtime: whether every `wait_for` participant has answered (lockstep waits for them anyway)."""
-        if self.config.mode == "lockstep":
-            return True
+        """Realtime: whether every `wait_for` participant has answered once."""
         answered = {"wam_driver": self._answered_tick >= 0, "planner": self.inbox.answered_obs_seq >= 0}
         return all(answered[who] for who in self.config.wait_for)
 

@@ -51,6 +51,9 @@ class PlannerConfig:
     lost_timeout_ns: int = 250_000_000  # no accepted observation for this long: ball lost
     # -- timing of the plans ---------------------------------------------------------------------
     latency_ns: int = 5_000_000  # processing latency: a trajectory starts >= observation stamp + this
+    #: ... and >= the latest known time (the sim clock in realtime) + this [ns]: a frame that reaches the
+    #: planner late gets a later start, one that comes on time does not (0: off, as lockstep needs)
+    min_lead_ns: int = 0
     future_tolerance_ns: int = 50_000_000  # observations later than the latest known time + this are refused
     finish_s: float = 0.4  # [s] finishing segment (follow-through to rest)
     min_finish_s: float = 0.15  # [s] shortest finishing segment (near a joint limit)
@@ -83,7 +86,7 @@ class PlannerConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"planner.{name} must be > 0, got {value!r}")
-        for name in ("latency_ns", "future_tolerance_ns", "incoming_speed", "racket_contact_offset"):
+        for name in ("latency_ns", "min_lead_ns", "future_tolerance_ns", "incoming_speed", "racket_contact_offset"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"planner.{name} must be >= 0, got {value!r}")

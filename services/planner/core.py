@@ -7,7 +7,8 @@ machine; carry out its command (a posture move, or plan/re-plan hitting + finish
 hitting joint velocity, quintic trajectories, limit checks, with other goals and other hitting planes
 when a plan is infeasible); answer with the new trajectory, if any, and a status.
 
-Every trajectory starts at t0 = observation stamp + latency_ns, from the state of the previously sent
+Every trajectory starts at t0 = observation stamp + latency_ns (and no earlier than the latest known
+time + min_lead_ns), from the state of the previously sent
 trajectory at t0 (position, velocity, acceleration), so it splices continuously onto what the driver
 is executing; the first one starts from the measured arm state (``on_arm_state``). Trajectories end at
 rest, and after its end a trajectory's state is its end point at rest (the driver holds it).
@@ -265,7 +266,7 @@ class PlannerCore:
         """Plan a posture move unless the last trajectory already goes there."""
         if self._going_to == name:
             return reason
-        t0 = t_ns + self.config.latency_ns
+        t0 = self._plan_start(t_ns)
         start = self._start_state(t0)
         if start is None:
             return f"{reason}; no arm state yet, nothing planned"
@@ -281,7 +282,7 @@ class PlannerCore:
                   out: list[PlannerOutput]) -> str:
         """Try up to max_attempts_per_update (hitting point, goal target) candidates; send the first that fits."""
         cfg = self.config
-        t0 = t_ns + cfg.latency_ns
+        t0 = self._plan_start(t_ns)
         start = self._start_state(t0)
         if start is None:
             return f"{reason}; no arm state yet, nothing planned"
@@ -447,6 +448,13 @@ class PlannerCore:
         self._sent.append(traj)
         self.counters.trajectories += 1
         out.append(traj)
+
+    def _plan_start(self, t_obs_ns: int) -> int:
+        """When a trajectory planned from the observation at t_obs_ns starts [ns]."""
+        t0 = t_obs_ns + self.config.latency_ns
+        if self.config.min_lead_ns > 0 and self._latest_ns is not None:
+            t0 = max(t0, self._latest_ns + self.config.min_lead_ns)
+        return t0
 
     def _advance_time(self, stamp_ns: int) -> None:
         if self._latest_ns is None or stamp_ns > self._latest_ns:

@@ -41,22 +41,22 @@ class PlannerNodeConfig:
     seed: int = 0  #: seed of the goal draws
     model_path: str = str(DEFAULT_WAM_MJCF)  #: arm MJCF (by path: no sim_bridge in the lab)
     arm_state_timeout_s: float = 10.0  #: lockstep: wait this long for the driver's state of a frame's tick
-    #: Realtime: trajectories start >= observation stamp + this instead of latency_ns (0: latency_ns) [ns].
-    #: Rendering, vision, planning and transport take real time there, and a trajectory that reaches the
-    #: driver after its start is spliced late, off the plan it was made for, so the driver refuses it.
-    realtime_latency_ns: int = 0
+    #: Realtime: trajectories also start >= the sim clock when planning begins + this (the core's
+    #: min_lead_ns) [ns]. Rendering, vision and transport take real time there, so a frame can reach the
+    #: planner late; a plan started only latency_ns after it would reach the driver after its start, be
+    #: spliced off the plan it was made for, and be refused.
+    realtime_lead_ns: int = 0
 
     def __post_init__(self) -> None:
-        if isinstance(self.realtime_latency_ns, bool) or not isinstance(self.realtime_latency_ns, int) \
-                or not 0 <= self.realtime_latency_ns <= 500_000_000:
-            raise ValueError(f"planner.realtime_latency_ns: expected an integer in [0, 500 ms], "
-                             f"got {self.realtime_latency_ns!r}")
+        value = self.realtime_lead_ns
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 500_000_000:
+            raise ValueError(f"planner.realtime_lead_ns: expected an integer in [0, 500 ms], got {value!r}")
 
 
 def split_config(table: dict[str, Any]) -> tuple[PlannerNodeConfig, PlannerConfig]:
     """The [planner] table holds the node's own keys and the core's PlannerConfig keys."""
     table = dict(table)
-    node_keys = {k: table.pop(k) for k in ("seed", "model_path", "arm_state_timeout_s", "realtime_latency_ns")
+    node_keys = {k: table.pop(k) for k in ("seed", "model_path", "arm_state_timeout_s", "realtime_lead_ns")
                  if k in table}
     return PlannerNodeConfig(**node_keys), PlannerConfig.from_toml(table)
 
@@ -78,8 +78,8 @@ class PlannerNode:
         self.node_config = node_config
         self.service = service
         self.lockstep = lockstep
-        if not lockstep and node_config.realtime_latency_ns > 0:
-            config = dataclasses.replace(config, latency_ns=node_config.realtime_latency_ns)
+        if not lockstep and node_config.realtime_lead_ns > 0:
+            config = dataclasses.replace(config, min_lead_ns=node_config.realtime_lead_ns)
         self.core = PlannerCore(config, load_arm_model(node_config.model_path),
                                 np.random.default_rng(node_config.seed))
         self._observations: queue.Queue[BallObservation] = queue.Queue()

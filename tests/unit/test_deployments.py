@@ -93,13 +93,13 @@ def test_a_bad_scheduling_table_is_refused_naming_the_key(tmp_path, text, messag
     assert str(path) in str(info.value)
 
 
-def test_the_planner_uses_its_realtime_latency_only_in_realtime():
+def test_the_planners_realtime_lead_is_a_node_key_and_checked():
     from services.planner.node import PlannerNodeConfig
 
-    node, core = split_config({"latency_ns": 24_000_000, "realtime_latency_ns": 80_000_000})
-    assert node.realtime_latency_ns == 80_000_000 and core.latency_ns == 24_000_000
-    with pytest.raises(ValueError, match="realtime_latency_ns"):
-        PlannerNodeConfig(realtime_latency_ns=-1)
+    node, core = split_config({"latency_ns": 24_000_000, "realtime_lead_ns": 30_000_000})
+    assert node.realtime_lead_ns == 30_000_000 and core.latency_ns == 24_000_000 and core.min_lead_ns == 0
+    with pytest.raises(ValueError, match="realtime_lead_ns"):
+        PlannerNodeConfig(realtime_lead_ns=-1)
 
 
 def test_tt_stack_reports_the_cpu_time_of_its_processes(tmp_path):

@@ -244,3 +244,20 @@ def test_a_plan_the_driver_dropped_is_not_spliced_onto(arm):
     assert later, "the planner planned nothing after the re-base"
     start = state_at(later[0], later[0].segments[0].t0_ns)
     assert np.allclose(start.q, q_hold, atol=1e-9) and np.allclose(start.qd, 0.0, atol=1e-9)
+
+
+def test_a_late_observation_starts_its_plan_the_lead_after_the_clock(arm):
+    """min_lead_ns (realtime): an observation that reaches the planner 40 ms after its capture gets a plan
+    starting 30 ms after the clock, not latency_ns after the capture; one on time keeps latency_ns."""
+    from dataclasses import replace
+
+    config = replace(CFG, latency_ns=24 * MS, min_lead_ns=30 * MS)
+    late, on_time = new_core(arm, config), new_core(arm, config)
+    t, p = served()[0]
+    late.on_clock(t + 40 * MS)
+    first = [o for o in late.on_observation(t, p) if isinstance(o, JointTrajectory)][0]
+    assert first.segments[0].t0_ns == t + 70 * MS
+    on_time.on_clock(t)
+    first = [o for o in on_time.on_observation(t, p) if isinstance(o, JointTrajectory)][0]
+    assert first.segments[0].t0_ns == t + 30 * MS  # the clock at the capture + 30 ms beats t + 24 ms
+    assert new_core(arm, replace(config, min_lead_ns=0)).on_observation(t, p)[0].segments[0].t0_ns == t + 24 * MS
