@@ -24,11 +24,11 @@ import numpy as np
 
 from interfaces import keys
 from runtime.bus import BusConfig, open_session
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
+from runtime.deployment import DEFAULT_CONFIG, SERVICES, ConfigError, load_deployment
 from runtime.inprocess import BallRecord, InProcessStack
 from runtime.report import summarize, timing_plots, write_results
 from runtime.service import query_counters
-from runtime.up import SERVICES, Stack
+from runtime.up import Stack
 from sim_bridge.node import SimBridgeConfig
 
 
@@ -188,8 +188,8 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                     raise
                 time.sleep(0.2)
         subs, probes = collector.attach(session)
-        for name in ("sim_bridge", "wam_driver", "vision", "planner"):
-            stack.start(name, SERVICES[name])
+        for name, module in SERVICES.items():
+            stack.start(name, module)
         started, sim0, probes_sim_s = time.monotonic(), None, None
         shown = 0
         while True:
@@ -222,7 +222,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         wall = time.monotonic() - wall0
         cpu_s = {name: used - cpu0_s.get(name, 0.0) for name, used in stack.cpu_seconds().items()}
         counters = {}
-        for name in ("sim_bridge", "wam_driver", "vision", "planner"):
+        for name in SERVICES:
             try:
                 counters[name] = query_counters(session, name)
             except TimeoutError:

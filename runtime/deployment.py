@@ -51,7 +51,9 @@ def build(doc: dict[str, Any], name: str, factory: Any) -> Any:
         raise ConfigError(f"{doc['_path']}: {exc}") from exc
 
 
-SERVICES = ("sim_bridge", "wam_driver", "vision", "planner")
+#: The stack's services in start order, and the module each runs as (`python -m <module>`).
+SERVICES = {"sim_bridge": "sim_bridge", "wam_driver": "services.wam_driver", "vision": "services.vision",
+            "planner": "services.planner"}
 #: Linux SCHED_FIFO priorities (1-99) a service may ask for.
 PRIORITY_RANGE = (1, 99)
 

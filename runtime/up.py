@@ -27,14 +27,10 @@ from typing import Any
 
 from interfaces import keys
 from runtime.bus import config_from_table
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
+from runtime.deployment import DEFAULT_CONFIG, SERVICES, ConfigError, build, bus_config, load_deployment
 from runtime.recording import RECORDING_FILE, VIDEO_FILE, Recorder, RecordingConfig, load_recording, render_video
 from runtime.recording import subscribe as subscribe_recorder
 from runtime.service import make_logger
-
-#: Services in start order, and the module that runs each.
-SERVICES = {"sim_bridge": "sim_bridge", "wam_driver": "services.wam_driver", "vision": "services.vision",
-            "planner": "services.planner"}
 
 
 @dataclass(frozen=True)
