@@ -58,7 +58,6 @@ class Collector:
         self.stages: list[tuple[int, str]] = []  # (t_obs, stage)
         self._ball_in_play = 0
         self.probing = True  #: the timing probes are declared (the observations outlive them)
-        self.progress: list[tuple[float, float]] = []  #: (wall [s], sim [s]) since the first tick, for the RTF plot
 
     def attach(self, session: Any) -> tuple[list[Any], list[Any]]:
         """Subscribe; returns (what the records need for the whole run, the timing probes).
@@ -191,6 +190,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         for name, module in SERVICES.items():
             stack.start(name, module)
         started, sim0, probes_sim_s = time.monotonic(), None, None
+        progress: list[tuple[float, float]] = []  # (wall [s], sim [s]) since the first tick, for the RTF plot
         shown = 0
         while True:
             dead = stack.dead()
@@ -200,9 +200,8 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                 decided = [b for b in collector.decided if collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
                     sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
-                if sim0 is not None and (not collector.progress or
-                                         time.monotonic() - wall0 >= collector.progress[-1][0] + 0.5):
-                    collector.progress.append((time.monotonic() - wall0, (collector.sim_ns - sim0) / 1e9))
+                if sim0 is not None and (not progress or time.monotonic() - wall0 >= progress[-1][0] + 0.5):
+                    progress.append((time.monotonic() - wall0, (collector.sim_ns - sim0) / 1e9))
                 if probes and collector.probes_done():
                     for sub in probes:
                         sub.undeclare()
@@ -235,7 +234,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
             extra_meta = {"sim_time_s": sim_s, "wall_time_s": wall, "real_time_factor": sim_s / wall,
                           "hop_latency_ms": collector.hop_latencies_ms(), "setup_s": wall0 - started,
                           "hop_latency_samples_ms": collector.hop_latency_samples_ms(),
-                          "progress_wall_sim_s": list(collector.progress),
+                          "progress_wall_sim_s": progress,
                           "hop_latency_window_sim_s": probes_sim_s or sim_s,
                           # CPU each process used from the first tick to the last ball [s]
                           "cpu_s": cpu_s, "cores": os.cpu_count(),
