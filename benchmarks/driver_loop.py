@@ -38,7 +38,7 @@ def main() -> None:
                                   '[wam_driver]\nbackend = "sim"\nstate_timeout_ns = 15_000_000\n')
     procs = Processes(tmp)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     s = session_when_up(port)
     arrivals: list[int] = []
     try:

@@ -1,4 +1,4 @@
-"""Open-loop check of the planner chain (goal, IK, timing) in the real world, before the closed loop exists.
+"""Open-loop check of the planner chain (goal, IK, timing) in the real world, without driver or dynamics.
 
 SimWorld serves launcher balls; PlannerCore gets the ball's ground truth at the 60 Hz frame times while the
 ball is in view (optionally with Gaussian noise, like a triangulated ball) and the arm's desired state

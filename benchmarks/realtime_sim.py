@@ -44,7 +44,7 @@ def main() -> None:
                    f'[sim_bridge]\nmode = "realtime"\nrender = true\ncamera_width = {args.width}\n'
                    f'camera_height = {args.height}\nserve_period_s = 2.0\nwait_for = []\n')
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    router = subprocess.Popen([sys.executable, "-m", "runtime.router", "--config", str(cfg)], cwd=REPO, env=env)
+    router = subprocess.Popen([sys.executable, "-m", "tt.router", "--config", str(cfg)], cwd=REPO, env=env)
     time.sleep(1.0)
     session = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{port}",)))
     clock: list[tuple[float, int]] = []

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from interfaces import graph
 from interfaces.codec import FieldSpec, Struct
 from interfaces.keys import ALIVE, TOPICS
 from interfaces.messages import MESSAGES
@@ -62,8 +63,8 @@ def render() -> str:
              "| Key | Message | Publisher | Subscribers | Rate | Description |", "|---|---|---|---|---|---|"]
     for t in TOPICS:
         rate = f"{t.rate_hz:g} Hz" if t.rate_hz is not None else "event"
-        lines.append(f"| `{t.key}` | {t.message.__name__} | {_cell(t.publisher)} | "
-                     f"{', '.join(t.subscribers)} | {rate} | {_cell(t.description)} |")
+        lines.append(f"| `{t.key}` | {t.message.__name__} | {_cell(', '.join(graph.publisher_names(t.key)))} | "
+                     f"{_cell(', '.join(graph.subscriber_names(t.key)))} | {rate} | {_cell(t.description)} |")
     lines += ["", f"Liveliness: every service declares the token `{ALIVE.replace('*', '<service>')}` "
                   f"(subscribe to `{ALIVE}`); it carries no payload.", "", "### Messages", ""]
     structs: list[type[Struct]] = []

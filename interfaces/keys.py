@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 from interfaces.codec import NAME_RE, DecodeError, Message, decode_as
 from interfaces.messages import (
-    Ack,
     ArmState,
     BallObservation,
     BallTruth,
@@ -19,6 +18,7 @@ from interfaces.messages import (
     Clock,
     JointTorque,
     JointTrajectory,
+    LockstepTick,
     Outcome,
     PlannerStatus,
     ServeCommand,
@@ -35,12 +35,12 @@ SIM_OUTCOME = "tt/sim/outcome"
 SIM_SERVE = "tt/sim/serve"
 SIM_WAM_STATE = "tt/sim/wam/state"
 SIM_WAM_TORQUE = "tt/sim/wam/torque"
+SIM_LOCKSTEP_TICK = "tt/sim/lockstep/tick"
 VISION_BALL = "tt/vision/ball"
 PLANNER_STATUS = "tt/planner/status"
 PLANNER_TRAJECTORY = "tt/planner/trajectory"
 WAM_STATE = "tt/wam/state"
 WAM_STATUS = "tt/wam/status"
-ACK = "tt/ack/*"
 ADMIN_COUNTERS = "tt/admin/*/counters"
 ALIVE = "tt/alive/*"
 """Liveliness tokens (no payload, so not in TOPICS): each service declares tt/alive/<service>."""
@@ -48,12 +48,10 @@ ALIVE = "tt/alive/*"
 
 @dataclass(frozen=True)
 class Topic:
-    """One key: what travels on it, who publishes, who listens, how often."""
+    """One key: what travels on it and how often (who publishes and who listens: interfaces.graph)."""
 
     key: str
     message: type[Message]
-    publisher: str
-    subscribers: tuple[str, ...]
     rate_hz: float | None
     """Nominal rate; None for event-driven keys."""
     description: str
@@ -62,36 +60,36 @@ class Topic:
 
 
 TOPICS: tuple[Topic, ...] = (
-    Topic(CLOCK, Clock, "sim_bridge", ("planner (realtime)",), 500.0,
+    Topic(CLOCK, Clock, 500.0,
           "sim time, one per control tick; in realtime the planner judges stale observations by it"),
-    Topic(SIM_CAMERA_FRAME, CameraFrame, "sim_bridge", ("vision",), 60.0,
+    Topic(SIM_CAMERA_FRAME, CameraFrame, 60.0,
           "rendered image of camera <name>", name_field="camera"),
-    Topic(SIM_CAMERA_CALIBRATION, CameraCalibration, "sim_bridge", ("vision",), 1.0,
+    Topic(SIM_CAMERA_CALIBRATION, CameraCalibration, 1.0,
           "calibration of camera <name>, republished at 1 Hz so late subscribers get it",
           name_field="camera"),
-    Topic(SIM_BALL_TRUTH, BallTruth, "sim_bridge", ("runtime", "tests"), 500.0,
+    Topic(SIM_BALL_TRUTH, BallTruth, 500.0,
           "ground-truth ball state, one per control tick (for scoring and plots, never for the planner)"),
-    Topic(SIM_OUTCOME, Outcome, "sim_bridge", ("runtime",), None,
+    Topic(SIM_OUTCOME, Outcome, None,
           "the referee's verdict, once per ball"),
-    Topic(SIM_SERVE, ServeCommand, "runtime", ("sim_bridge",), None,
+    Topic(SIM_SERVE, ServeCommand, None,
           "serve a ball (launcher draw or explicit state), once per ball"),
-    Topic(SIM_WAM_STATE, ArmState, "sim_bridge", ("wam_driver",), 500.0,
-          "measured state of the simulated arm; in lockstep, the control tick to answer"),
-    Topic(SIM_WAM_TORQUE, JointTorque, "wam_driver", ("sim_bridge",), 500.0,
+    Topic(SIM_WAM_STATE, ArmState, 500.0,
+          "measured state of the simulated arm, one per control tick: the tick the driver answers"),
+    Topic(SIM_LOCKSTEP_TICK, LockstepTick, 500.0,
+          "lockstep only: the trajectory the driver must hold before it answers the tick of the same seq"),
+    Topic(SIM_WAM_TORQUE, JointTorque, 500.0,
           "torque command for the simulated arm, one answer per ArmState tick"),
-    Topic(VISION_BALL, BallObservation, "vision", ("planner", "sim_bridge"), 60.0,
+    Topic(VISION_BALL, BallObservation, 60.0,
           "triangulated ball or 'not seen', one per frame set"),
-    Topic(PLANNER_STATUS, PlannerStatus, "planner", ("sim_bridge", "runtime"), 60.0,
+    Topic(PLANNER_STATUS, PlannerStatus, 60.0,
           "stage and plan, one per observation (after any trajectory it triggers)"),
-    Topic(PLANNER_TRAJECTORY, JointTrajectory, "planner", ("wam_driver", "sim_bridge"), None,
+    Topic(PLANNER_TRAJECTORY, JointTrajectory, None,
           "joint trajectory, whenever the planner plans or re-plans"),
-    Topic(WAM_STATE, WamState, "wam_driver", ("planner", "runtime"), 500.0,
+    Topic(WAM_STATE, WamState, 500.0,
           "the driver's measured and desired joint state, every control tick"),
-    Topic(WAM_STATUS, WamStatus, "wam_driver", ("planner", "runtime"), 10.0,
+    Topic(WAM_STATUS, WamStatus, 10.0,
           "driver state and counters, at 10 Hz and on every state change"),
-    Topic(ACK, Ack, "<service>", ("sim_bridge",), None,
-          "lockstep acknowledgement from a service with no other natural answer", name_field="service"),
-    Topic(ADMIN_COUNTERS, ServiceCounters, "<service>", ("tt tools",), None,
+    Topic(ADMIN_COUNTERS, ServiceCounters, None,
           "queryable: a get on it replies with the service's counters", name_field="service"),
 )
 
@@ -110,11 +108,6 @@ def camera_frame_key(camera: str) -> str:
 def camera_calibration_key(camera: str) -> str:
     """tt/sim/camera/<camera>/calibration"""
     return _named(SIM_CAMERA_CALIBRATION, camera)
-
-
-def ack_key(service: str) -> str:
-    """tt/ack/<service>"""
-    return _named(ACK, service)
 
 
 def admin_counters_key(service: str) -> str:

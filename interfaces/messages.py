@@ -1,6 +1,6 @@
 """Every message that crosses a process boundary, with the unit and frame of every field.
 
-Conventions (docs/interfaces.md, DESIGN section 5): SI units, radians, world frame W (origin at the centre
+Conventions (docs/interfaces.md, docs/architecture.md): SI units, radians, world frame W (origin at the centre
 of the table's surface, z up, y towards the opponent, x to the robot's forehand), joint vectors of the
 7-DoF WAM ordered joint 1..7. `stamp_ns` is the time of what a message describes, in integer ns: sim
 time in simulation, wall-clock time in the lab.
@@ -15,6 +15,9 @@ import numpy as np
 from interfaces.codec import FieldError, Message, Struct, schema, spec
 
 N_JOINTS = 7
+"""Joints of the WAM, joint 1 (base) to joint 7 (wrist); every joint vector has this length."""
+CONTROL_PERIOD_NS = 2_000_000
+"""One control tick [ns]: the arm's state and torques at 500 Hz, as libbarrett runs the real WAM."""
 ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 """Image encoding -> bytes per pixel."""
 MAX_FRAME_BYTES = 1920 * 1080 * 3
@@ -124,10 +127,21 @@ class ArmState(Message):
     q: np.ndarray = joints("joint angles", "rad")
     qd: np.ndarray = joints("joint velocities", "rad/s")
     tau_applied: np.ndarray = joints("joint torques applied over the step that ended at stamp_ns", "N m")
-    trajectory_seq: int | None = spec("int", "lockstep barrier: seq of the latest JointTrajectory the planner has "
-                                      "acknowledged for frames that take effect by this tick; the driver answers "
-                                      "only once it holds that trajectory. nil when there is none (or in realtime)",
-                                      optional=True)
+
+
+@schema
+class LockstepTick(Message):
+    """Lockstep only: what the driver must hold before it answers control tick `seq` of the simulated arm.
+
+    sim_bridge publishes one per tick, beside the tick's ArmState (which is the arm's physical state and
+    nothing else). Only the sim backend reads it; a real arm has no such barrier.
+    """
+
+    stamp_ns: int = stamp("time of the control tick (the ArmState's stamp)")
+    seq: int = spec("int", "control tick number, the ArmState's seq")
+    trajectory_seq: int | None = spec("int", "seq of the latest JointTrajectory the planner has acknowledged for "
+                                      "frame sets that take effect by this tick; the driver answers the tick "
+                                      "only once it holds that trajectory. nil when there is none", optional=True)
 
 
 @schema
@@ -313,15 +327,6 @@ class WamStatus(Message):
 
 
 @schema
-class Ack(Message):
-    """Lockstep acknowledgement: `service` has finished with the step stamped stamp_ns."""
-
-    stamp_ns: int = stamp("stamp_ns of the step or message answered")
-    service: str = spec("name", "the answering service, the <service> in tt/ack/<service>")
-    seq: int = spec("int", "seq of the message answered")
-
-
-@schema
 class ServiceCounters(Message):
     """A service's traffic and health counters, the reply to a query on tt/admin/<service>/counters."""
 
@@ -336,5 +341,5 @@ class ServiceCounters(Message):
 
 MESSAGES: tuple[type[Message], ...] = (
     Clock, CameraFrame, CameraCalibration, ArmState, JointTorque, BallTruth, Outcome, ServeCommand,
-    BallObservation, PlannerStatus, JointTrajectory, WamState, WamStatus, Ack, ServiceCounters,
+    BallObservation, PlannerStatus, JointTrajectory, WamState, WamStatus, LockstepTick, ServiceCounters,
 )

@@ -14,11 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import re
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
+
+from runtime.config import load_config
 
 MODES = ("peer", "client", "router")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -47,7 +49,7 @@ class BusConfig:
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> BusConfig:
-        return config_from_table(cls, table, "bus")
+        return load_config(cls, table, "bus")
 
     def to_zenoh(self) -> zenoh.Config:
         cfg = zenoh.Config()
@@ -68,34 +70,6 @@ def _check_endpoints(where: str, endpoints: tuple[str, ...]) -> None:
     for endpoint in endpoints:
         if not isinstance(endpoint, str) or not ENDPOINT_RE.fullmatch(endpoint):
             raise ValueError(f"{where}: {endpoint!r} is not an endpoint like 'tcp/127.0.0.1:7447'")
-
-
-def config_from_table(cls: type, table: dict[str, Any], section: str) -> Any:
-    """Build dataclass `cls` from a TOML table; unknown keys and wrong types are refused by name."""
-    if not isinstance(table, dict):
-        raise ValueError(f"[{section}] must be a table")
-    known = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ValueError(f"[{section}]: unknown key(s) {unknown}; known: {sorted(known)}")
-    defaults = cls()  # every config dataclass has a default for every field
-    values = {}
-    for name, value in table.items():
-        default = getattr(defaults, name)
-        if isinstance(default, tuple):
-            if not isinstance(value, list):
-                raise ValueError(f"{section}.{name}: expected a list, got {type(value).__name__}")
-            value = tuple(value)
-        elif isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ValueError(f"{section}.{name}: expected true or false, got {value!r}")
-        elif isinstance(default, int | float) and not isinstance(value, bool):
-            if not isinstance(value, int | float) or (isinstance(default, int) and not isinstance(value, int)):
-                raise ValueError(f"{section}.{name}: expected a {type(default).__name__}, got {value!r}")
-        elif isinstance(default, str) and not isinstance(value, str):
-            raise ValueError(f"{section}.{name}: expected a string, got {value!r}")
-        values[name] = value
-    return cls(**values)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -140,7 +114,7 @@ class RouterConfig:
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> RouterConfig:
-        return config_from_table(cls, table, "router")
+        return load_config(cls, table, "router")
 
 
 #: Which user may publish which command key (the access-control rules of a secured deployment).

@@ -4,10 +4,14 @@ from it, and a bad file stops the process before anything starts, with the file 
 from __future__ import annotations
 
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from interfaces import graph
+from interfaces.graph import RUN_MODES
 from runtime.bus import BusConfig
+from runtime.config import load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
 SECTIONS = ("bus", "router", "sim_bridge", "wam_driver", "vision", "planner", "up", "bench", "scheduling")
@@ -51,36 +55,36 @@ def build(doc: dict[str, Any], name: str, factory: Any) -> Any:
         raise ConfigError(f"{doc['_path']}: {exc}") from exc
 
 
-#: The stack's services in start order, and the module each runs as (`python -m <module>`).
-SERVICES = {"sim_bridge": "sim_bridge", "wam_driver": "services.wam_driver", "vision": "services.vision",
-            "planner": "services.planner"}
 #: Linux SCHED_FIFO priorities (1-99) a service may ask for.
 PRIORITY_RANGE = (1, 99)
 
 
-def realtime_priority(doc: dict[str, Any], service: str) -> int:
-    """The [scheduling] table's realtime priority for `service` in realtime runs (0: the normal scheduler).
+@dataclass(frozen=True)
+class SchedulingConfig:
+    """The [scheduling] table: Linux SCHED_FIFO priorities for realtime runs.
 
-    `[scheduling] realtime_priority = { wam_driver = 50, ... }`: on a loaded machine the 500 Hz loop must
-    not wait behind rendering and planning for a core; a real robot's control loop runs the same way.
+    `realtime_priority = { wam_driver = 50, ... }`: on a loaded machine the 500 Hz loop must not wait
+    behind rendering and planning for a core; a real robot's control loop runs the same way.
     """
-    table = section(doc, "scheduling")
-    unknown = sorted(set(table) - {"realtime_priority"})
-    if unknown:
-        raise ConfigError(f"{doc['_path']}: [scheduling]: unknown key(s) {unknown}; known: ['realtime_priority']")
-    priorities = table.get("realtime_priority", {})
-    if not isinstance(priorities, dict) or sorted(set(priorities) - set(SERVICES)):
-        raise ConfigError(f"{doc['_path']}: scheduling.realtime_priority: expected a table of service = priority "
-                          f"for services {list(SERVICES)}, got {priorities!r}")
-    value = priorities.get(service, 0)
-    lo, hi = PRIORITY_RANGE
-    if isinstance(value, bool) or not isinstance(value, int) or not (value == 0 or lo <= value <= hi):
-        raise ConfigError(f"{doc['_path']}: scheduling.realtime_priority.{service}: expected 0 or an integer "
-                          f"in [{lo}, {hi}], got {value!r}")
-    return value
+
+    realtime_priority: dict[str, int] = field(default_factory=dict)  #: service -> 0 (normal) or 1..99
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.realtime_priority) - {s.name for s in graph.SERVICES})
+        if unknown:
+            raise ValueError(f"scheduling.realtime_priority: expected a table of service = priority for services "
+                             f"{[s.name for s in graph.SERVICES]}, got {unknown}")
+        lo, hi = PRIORITY_RANGE
+        for service, value in self.realtime_priority.items():
+            if not (value == 0 or lo <= value <= hi):
+                raise ValueError(f"scheduling.realtime_priority.{service}: expected 0 or an integer in [{lo}, {hi}], "
+                                 f"got {value!r}")
 
 
-RUN_MODES = ("realtime", "lockstep")
+def realtime_priority(doc: dict[str, Any], service: str) -> int:
+    """The [scheduling] table's realtime priority for `service` in realtime runs (0: the normal scheduler)."""
+    return build(doc, "scheduling", lambda table: load_config(SchedulingConfig, table, "scheduling")
+                 ).realtime_priority.get(service, 0)
 
 
 def add_run_mode_argument(parser: Any) -> None:

@@ -1,5 +1,5 @@
 """World demo: serve balls at the arm holding its comfort posture, print the referee's outcomes, and write
-a short video from the spectator camera. Until the whole stack runs, this is what `tt demo` shows."""
+a short video from the spectator camera. `tt demo` runs it: the world alone, without the services."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from interfaces.messages import OUTCOMES
 from sim_bridge.video import VideoWriter
 from sim_bridge.world import SimWorld, WorldConfig
 
-#: RL joint PD gains (shared/reference/barrett_wam.md, 1.3): Kp [N m/rad], Kd [N m s/rad].
+#: RL joint PD gains (docs/reference.md 1.3): Kp [N m/rad], Kd [N m s/rad].
 KP = np.array([200.0, 300.0, 100.0, 50.0, 10.0, 10.0, 2.5])
 KD = np.array([7.0, 15.0, 5.0, 2.5, 0.3, 0.3, 0.075])
 SERVE_PERIOD_NS = 2_500_000_000  # a new ball every 2.5 s of simulated time

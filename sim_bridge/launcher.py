@@ -2,7 +2,7 @@
 
 Protocol (after the paper's "served randomly ... to the forehand of the robot", "a virtual plane which the
 ball has to pass"): a bounce point is drawn uniformly on the robot's forehand half-court, x in [0, 0.7],
-y in [-1.31, -0.07] (DESIGN section 6), and a net-crossing height of the ball centre uniformly in
+y in [-1.31, -0.07] (docs/reference.md 4.1), and a net-crossing height of the ball centre uniformly in
 [0.25, 0.40] m above the surface; the launch velocity from the launcher's mouth (behind the opponent's end
 line) is then solved so that the ball, flown through the simulator's own physics (drag, Magnus when
 enabled), crosses the net at that height and bounces on that point. Solving against the simulator itself,
@@ -16,7 +16,7 @@ same generator, so the stream stays seeded. Why: a ball bouncing in the front 40
 bounces again on the table, or drops below it, long before it comes near a robot that stands behind its
 end line (`benchmarks/planner_reach_ceiling.py --serve-protocol whole_court`, seed 0: 56 of 100 never
 come within reach), so the paper's plane could never be passed by them. Protocol "whole_court" keeps
-every draw (DESIGN's text).
+every draw: the bounce area read literally, reachable or not.
 """
 
 from __future__ import annotations
@@ -255,7 +255,7 @@ def _drag_free_launch(p0: np.ndarray, goal: np.ndarray, g: float = 9.81) -> tupl
     """First guess without drag: a parabola through the net plane at the goal height onto the bounce point.
 
     With alpha = (0 - y0)/(y_b - y0) the fraction of the way at which the ball crosses y = 0, the height
-    there is z(alpha t_b) = z_n; solving the parabola for t_b gives the formula below (DESIGN section 7).
+    there is z(alpha t_b) = z_n; solving the parabola for t_b gives the formula below (docs/reference.md 4.2).
     """
     x_b, y_b, z_n = goal
     z_t = BALL_RADIUS
@@ -272,7 +272,7 @@ def set_ball_aerodynamics(model: mujoco.MjModel, magnus: bool, coefficient: floa
     """The ball's air forces: drag from the scene, Magnus lift on or off, and no added-mass terms.
 
     Magnus: MuJoCo's Magnus force is C_M rho V (w x v) with V the ball's volume; C_M = 0.067 reproduces
-    the RL group's lumped a = 0.001 (w x v) (shared/reference/table_tennis.md, 3.1). geom_fluid[5] is the
+    the RL group's lumped a = 0.001 (w x v) (docs/reference.md 3.1). geom_fluid[5] is the
     Magnus coefficient (layout: flag, blunt, slender, angular, Kutta, Magnus, virtual mass (3), virtual
     inertia (3)).
 

@@ -13,12 +13,12 @@ driver could not answer (counters `realtime_slips`, `realtime_slipped_us`). Fram
 step go out as CameraFrames; referee outcomes, ball truth every tick, calibrations at start and at 1 Hz
 of sim time.
 
-Lockstep barrier for the planner (docs/interfaces.md, "Lockstep"): a frame set captured at t_f is meant
-to act on the arm from t_f + decision_latency at the earliest (vision, planning and transport time put
-back). Before publishing tick k the bridge therefore waits until the planner has answered (PlannerStatus
-with obs_seq) every frame set with t_f + decision_latency <= t_k, and stamps tick k with the latest
-trajectory seq those answers name; the driver computes tick k only once it holds that trajectory. Zenoh
-orders messages per publisher only, so every wait names the sequence number it waits for.
+Lockstep (the step order and barrier of runtime/lockstep.py): a frame set captured at t_f acts on the arm
+from t_f + decision_latency at the earliest (vision, planning and transport time put back). Before
+publishing tick k the bridge waits until the planner has answered (PlannerStatus with obs_seq) every frame
+set due at t_k, and publishes beside tick k's ArmState a LockstepTick naming the latest trajectory seq
+those answers name; the driver answers tick k only once it holds that trajectory. Zenoh orders messages
+per publisher only, so every wait names the sequence number it waits for.
 """
 
 from __future__ import annotations
@@ -30,8 +30,6 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -44,20 +42,20 @@ from interfaces.messages import (
     CameraFrame,
     Clock,
     JointTorque,
+    LockstepTick,
     Outcome,
     PlannerStatus,
     ServeCommand,
 )
-from runtime.bus import config_from_table
 from runtime.deployment import build
+from runtime.lockstep import FrameBarrier, answered_tick
 from runtime.service import Service, run_node, set_thread_priority
+from sim_bridge.config import SimBridgeConfig
 
 if TYPE_CHECKING:
     from sim_bridge.launcher import Aim, BallState, Launcher
-    from sim_bridge.world import FrameSnapshot, WorldConfig
+    from sim_bridge.world import FrameSnapshot
 
-MODES = ("realtime", "lockstep")
-PARTICIPANTS = ("wam_driver", "planner")
 CALIBRATION_PERIOD_NS = 1_000_000_000
 #: Realtime: with no torque for this long the simulated arm's brakes engage [ns].
 BRAKE_AFTER_NS = 50_000_000
@@ -68,66 +66,6 @@ STEP_LEAD_NS = 300_000
 SLIP_AFTER_NS = 10_000_000
 
 
-@dataclass(frozen=True)
-class SimBridgeConfig:
-    mode: str = "realtime"  #: realtime or lockstep
-    seed: int = 0  #: launcher seed
-    render: bool = True  #: render and publish the vision cameras
-    camera_width: int = 640  #: [px]
-    camera_height: int = 480  #: [px]
-    magnus: bool = False  #: spin lift on the ball
-    serve_period_s: float = 0.0  #: > 0: serve a launcher ball every this many seconds of sim time
-    first_serve_s: float = 0.5  #: sim time of the first automatic serve [s]
-    balls: int = 0  #: automatic serves stop after this many (0: no limit)
-    serves_file: str = ""  #: automatic serves replay this file (docs/serves.md) instead of launcher draws
-    #: launcher draws: "playable" (the ball passes the virtual plane, sim_bridge/launcher.py) or "whole_court"
-    serve_protocol: str = "playable"
-    duration_s: float = 0.0  #: stop after this much sim time (0: run until stopped)
-    #: Lockstep: whose answers each tick waits for. Realtime: whose answers the first automatic serve waits
-    #: for (the driver's torques, the planner's statuses), so that no ball is served to a stack still starting.
-    wait_for: tuple[str, ...] = ("wam_driver",)
-    decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
-    answer_timeout_s: float = 10.0  #: lockstep: wall time to wait for an answer before giving up
-    startup_timeout_s: float = 120.0  #: lockstep: wall time for the participants to join the bus
-    #: Lockstep: tick k applies the driver's answer to tick k - this (the command transport delay that
-    #: realtime has by nature). With 1 the driver computes tick k while the world steps it, instead of the
-    #: world waiting for every answer: the run is faster and matches realtime's timing.
-    torque_delay_ticks: int = 1
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"sim_bridge.mode: {self.mode!r} is not one of {MODES}")
-        bad = [p for p in self.wait_for if p not in PARTICIPANTS]
-        if bad:
-            raise ValueError(f"sim_bridge.wait_for: {bad} are not lockstep participants {PARTICIPANTS}")
-        for name in ("serve_period_s", "duration_s", "decision_latency_ms", "first_serve_s"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"sim_bridge.{name} must not be negative")
-        if not 0 <= self.torque_delay_ticks <= 10:
-            raise ValueError("sim_bridge.torque_delay_ticks must be between 0 and 10")
-        if self.answer_timeout_s <= 0 or self.balls < 0:
-            raise ValueError("sim_bridge.answer_timeout_s must be positive and balls not negative")
-        if self.serves_file and not Path(self.serves_file).is_file():
-            raise ValueError(f"sim_bridge.serves_file: {self.serves_file} does not exist")
-        from sim_bridge.launcher import PROTOCOLS
-
-        if self.serve_protocol not in PROTOCOLS:
-            raise ValueError(f"sim_bridge.serve_protocol: {self.serve_protocol!r} is not one of {PROTOCOLS}")
-
-    def world_config(self) -> WorldConfig:
-        """The world this deployment simulates (the node and the in-process harness build the same one)."""
-        from sim_bridge.launcher import LauncherConfig
-        from sim_bridge.world import CameraConfig, WorldConfig
-
-        return WorldConfig(render=self.render, defer_rendering=True, magnus=self.magnus,
-                           cameras=CameraConfig(width=self.camera_width, height=self.camera_height),
-                           launcher=LauncherConfig(protocol=self.serve_protocol))
-
-    @classmethod
-    def from_toml(cls, table: dict[str, Any]) -> SimBridgeConfig:
-        return config_from_table(cls, table, "sim_bridge")
-
-
 class AnswerTimeoutError(RuntimeError):
     """A lockstep participant did not answer in time."""
 
@@ -135,11 +73,11 @@ class AnswerTimeoutError(RuntimeError):
 class _Inbox:
     """What the bridge receives from other processes, guarded for the Zenoh callback threads."""
 
-    def __init__(self) -> None:
+    def __init__(self, barrier: FrameBarrier[int]) -> None:
         self.cond = threading.Condition()
         self.torques: dict[int, np.ndarray | None] = {}  # tick seq -> torque, None for the brakes
         self.answered_obs_seq = -1
-        self.trajectory_seq_by_obs: deque[tuple[int, int | None]] = deque()
+        self.barrier = barrier  # lockstep: the planner's answers go in here (under `cond`)
         self.serves: deque[ServeCommand] = deque()
 
     def on_torque(self, _key: str, msg: JointTorque) -> None:
@@ -168,7 +106,7 @@ class _Inbox:
         with self.cond:
             if msg.obs_seq > self.answered_obs_seq:
                 self.answered_obs_seq = msg.obs_seq
-                self.trajectory_seq_by_obs.append((msg.obs_seq, msg.trajectory_seq))
+                self.barrier.answered(msg.obs_seq, msg.trajectory_seq)
             self.cond.notify_all()
 
     def on_serve(self, _key: str, msg: ServeCommand) -> None:
@@ -220,11 +158,13 @@ class SimBridge:
         self.schedule = ServeSchedule(int(config.serve_period_s * 1e9), int(config.first_serve_s * 1e9), config.balls,
                                       load_serve_file(config.serves_file) if config.serves_file else None)
         self._next_draw = _NextDraw(self.world.launcher)
-        self.inbox = _Inbox()
+        self.barrier: FrameBarrier[int] = FrameBarrier(config.decision_latency_ns)  # frame seqs
+        self.inbox = _Inbox(self.barrier)
         lockstep = config.mode == "lockstep"
         s = service
         self._pub_clock = s.publisher(keys.CLOCK)
         self._pub_state = s.publisher(keys.SIM_WAM_STATE, block=lockstep)
+        self._pub_tick = s.publisher(keys.SIM_LOCKSTEP_TICK, block=True) if lockstep else None
         self._pub_truth = s.publisher(keys.SIM_BALL_TRUTH, block=lockstep)
         self._pub_outcome = s.publisher(keys.SIM_OUTCOME, block=True)
         cams = self.world.config.cameras.names
@@ -233,12 +173,10 @@ class SimBridge:
         s.subscribe(keys.SIM_WAM_TORQUE, self.inbox.on_torque)
         s.subscribe(keys.PLANNER_STATUS, self.inbox.on_planner_status)
         s.subscribe(keys.SIM_SERVE, self.inbox.on_serve)
-        self._frames_waiting: deque[tuple[int, int]] = deque()  # (frame seq, capture time) not yet answered
         # Frames are rendered in their own thread (MuJoCo releases the GIL while rendering), so a 5-10 ms
         # render never stalls the 2 ms control loop; snapshots keep the picture at its capture time.
         self._snapshots: queue.Queue[FrameSnapshot | None] = queue.Queue()
         self._render_thread = threading.Thread(target=self._render_loop, name="render", daemon=True)
-        self._trajectory_seq: int | None = None
         self._next_calibration_ns = 0
         self._answered_tick = -1  # realtime: the tick whose answer is in force
         self._answered_ns = 0  # realtime: sim time at which that answer was first applied
@@ -269,11 +207,14 @@ class SimBridge:
             if lockstep and "planner" in cfg.wait_for:
                 self._wait_for_planner(t_k)
             arm = self.world.arm_state()
-            self._pub_state.put(ArmState(stamp_ns=t_k, seq=self.ticks, q=arm.q, qd=arm.qd, tau_applied=arm.tau,
-                                         trajectory_seq=self._trajectory_seq if lockstep else None))
+            if self._pub_tick is not None:
+                self._pub_tick.put(LockstepTick(stamp_ns=t_k, seq=self.ticks,
+                                                trajectory_seq=self.barrier.required_trajectory_seq))
+            self._pub_state.put(ArmState(stamp_ns=t_k, seq=self.ticks, q=arm.q, qd=arm.qd, tau_applied=arm.tau))
             answered = self.ticks - cfg.torque_delay_ticks
             if lockstep and "wam_driver" in cfg.wait_for:
-                tau = self._wait_for_torque(answered) if answered >= 0 else None  # brakes until the first
+                tick = answered_tick(self.ticks, cfg.torque_delay_ticks)
+                tau = None if tick is None else self._wait_for_torque(tick)  # brakes until the first answer
             else:
                 if not lockstep:
                     self._sleep_until(t_k + self.world.config.control_period_ns - STEP_LEAD_NS)
@@ -380,7 +321,7 @@ class SimBridge:
     def _publish_step(self, result: Any) -> None:
         for snapshot in result.snapshots:
             self._snapshots.put(snapshot)
-            self._frames_waiting.append((snapshot.seq, snapshot.stamp_ns))
+            self.barrier.captured(snapshot.seq, snapshot.stamp_ns)
         for o in result.outcomes:
             self._pub_outcome.put(Outcome(stamp_ns=o.stamp_ns, ball_id=o.ball_id, outcome=o.outcome,
                                           p_WL=o.landing_point_W, contact_time_ns=o.racket_contact_ns,
@@ -416,10 +357,10 @@ class SimBridge:
         """Lockstep starts only when every participant is alive and listening: a lost first tick would
         stall the run."""
         deadline = time.monotonic() + self.config.startup_timeout_s
-        listening = {"wam_driver": self._pub_state, "planner": next(iter(self._pub_frame.values()))}
+        listening = {"wam_driver": [self._pub_state, self._pub_tick], "planner": [next(iter(self._pub_frame.values()))]}
         next_calibration = time.monotonic() + 1.0
         for who in self.config.wait_for:
-            while not (self.service.is_alive(who, 0.5) and listening[who].has_subscribers()):
+            while not (self.service.is_alive(who, 0.5) and all(p.has_subscribers() for p in listening[who])):
                 if time.monotonic() > next_calibration:  # republish: late subscribers need them
                     self._publish_calibrations(0)
                     next_calibration = time.monotonic() + 1.0
@@ -439,20 +380,16 @@ class SimBridge:
         return tau
 
     def _wait_for_planner(self, t_k: int) -> None:
-        latency_ns = int(self.config.decision_latency_ms * 1e6)
-        due = [seq for seq, t_f in self._frames_waiting if t_f + latency_ns <= t_k]
+        """Lockstep step 1 (runtime/lockstep.py): the planner has answered every frame set due at t_k."""
+        due = self.barrier.due(t_k)
         if not due:
             return
         last = due[-1]
         self._wait(lambda: self.inbox.answered_obs_seq >= last, f"planner for frame set {last}",
                    "lockstep_wait_planner_us")
-        while self._frames_waiting and self._frames_waiting[0][0] <= last:
-            self._frames_waiting.popleft()
+        self.barrier.take_due(t_k)
         with self.inbox.cond:
-            while self.inbox.trajectory_seq_by_obs and self.inbox.trajectory_seq_by_obs[0][0] <= last:
-                _, seq = self.inbox.trajectory_seq_by_obs.popleft()
-                if seq is not None:
-                    self._trajectory_seq = seq
+            self.barrier.settle(last)
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:

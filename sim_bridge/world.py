@@ -14,14 +14,15 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from interfaces.messages import CONTROL_PERIOD_NS
 from sim_bridge.launcher import Aim, BallState, Launcher, LauncherConfig, set_ball_aerodynamics
 from sim_bridge.referee import Outcome, Referee
 
 DEFAULT_SCENE = Path(__file__).resolve().parent / "models" / "barrett_wam" / "scene.xml"
 ARM_JOINTS = tuple(f"wam_j{i}" for i in range(1, 8))
 ARM_COLLISION_GEOMS = frozenset({"wam_upper_arm", "wam_forearm", "wam_wrist"})
-#: The RL group's default rest posture "RIGHT" (shared/reference/barrett_wam.md, 1.6): racket on the
-#: forehand side, just above table height behind the robot's end line.
+#: The RL group's default rest posture "RIGHT" (docs/reference.md 1.6): racket on the forehand side, at
+#: table height behind the robot's end line.
 Q_COMFORT = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
 #: Where the ball waits between serves: on the floor far behind the launcher, outside every camera view.
 P_BALL_PARKED_W = (0.0, 5.5, -0.74)
@@ -42,7 +43,7 @@ class CameraConfig:
 @dataclass(frozen=True)
 class WorldConfig:
     scene_path: Path = DEFAULT_SCENE
-    control_period_ns: int = 2_000_000  #: one `step` [ns]; a whole number of physics steps
+    control_period_ns: int = CONTROL_PERIOD_NS  #: one `step` [ns]; a whole number of physics steps
     magnus: bool = False  #: Magnus lift from spin on the ball
     render: bool = True  #: render the vision cameras at `cameras.fps`
     #: Return a FrameSnapshot per frame set instead of rendering inside `step`, for a caller that renders

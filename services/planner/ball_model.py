@@ -1,12 +1,12 @@
-# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (DESIGN.md 5)
+# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (docs/architecture.md)
 """Ball flight and table-bounce model in the world frame W: the one model the planner uses.
 
 Both the estimator (process model and its Jacobian) and the goal solver (shooting) fly the ball through
 this module, so that what the planner predicts and what it aims for agree by construction.
 
-Frame W (DESIGN.md section 5): origin at the centre of the playing surface, z = 0 on the surface, z up,
-y from the robot's end (y < 0) to the opponent's end (y > 0), x to the robot's right. All positions
-are of the ball centre, in metres; velocities in m/s; times in seconds.
+Frame W (docs/architecture.md, "Frames and conventions"): origin at the centre of the playing surface,
+z = 0 on the surface, z up, y from the robot's end (y < 0) to the opponent's end (y > 0), x to the
+robot's right. All positions are of the ball centre, in metres; velocities in m/s; times in seconds.
 
 Model:
 
@@ -14,7 +14,7 @@ Model:
   optional lumped Magnus term (``k_M`` [-], spin ``w`` [rad/s] constant during the flight);
 - table: when the centre reaches ``z = r`` over the table with ``v_z < 0``, a velocity reset at the
   contact instant, found inside the integration step by Newton on the sub-step length (to ~1e-12 m).
-  Two laws (reference/table_tennis.md 2.2):
+  Two laws (docs/reference.md 2.2):
 
   - fixed multipliers, the RL "no-spin" contact (``table_friction = 0``, the default):
     ``v_x <- c_x v_x, v_y <- c_y v_y, v_z <- -e_n v_z``;
@@ -74,7 +74,7 @@ class BallModelParams:
     """Physical constants of ball, air and table, and the integration step.
 
     Defaults: ITTF ball and table, C_D 0.5 at rho 1.2 (k_D = 0.1396 1/m, RL's 0.1414), RL's table
-    restitution 0.88 and tangential multipliers rounded to 0.7 (reference/table_tennis.md 2.2, 3.3).
+    restitution 0.88 and tangential multipliers rounded to 0.7 (docs/reference.md 2.2, 3.2).
     """
 
     g: float = 9.81  # gravity [m/s^2], along -z_W

@@ -12,21 +12,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import types
-import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from runtime.config import load_config
+from services.arm_model import DEFAULT_WAM_MJCF
 from services.planner.ball_model import BallModelParams
 from services.planner.estimator import EstimatorConfig
 from services.planner.goal_solver import GoalDistribution, GoalSolverConfig
 from services.planner.ik import IKConfig
 from services.planner.trajectory_planner import TrajectoryChecks
 
-__all__ = ["PlannerConfig", "Q_AWAITING", "Q_PREPARATION"]
+__all__ = ["PlannerConfig", "PlannerNodeConfig", "Q_AWAITING", "Q_PREPARATION", "split_config"]
 
-#: Awaiting (rest) posture: the RL group's 'RIGHT' posture (shared/reference/barrett_wam.md 1.6), racket on
-#: the forehand side just above table height, 0.8 m behind the end line; the simulated arm starts here.
+#: Awaiting (rest) posture: the RL group's 'RIGHT' posture (docs/reference.md 1.6), racket on the forehand
+#: side at table height, 0.8 m behind the end line; the simulated arm starts here.
 Q_AWAITING = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
 #: Preparation posture: the racket drawn back 9 cm from the rest posture with its face turned toward the
 #: net. It is the mean hitting posture of launcher balls less a quarter second of the mean hitting joint
@@ -115,70 +115,28 @@ class PlannerConfig:
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> PlannerConfig:
         """Build from a parsed TOML table; refuses unknown keys and bad values (ValueError naming the key)."""
-        return _build(cls, table, "planner")
+        return load_config(cls, table, "planner")
 
 
-_SUBTABLES: dict[str, type] = {
-    "ik": IKConfig,
-    "checks": TrajectoryChecks,
-    "goal": GoalDistribution,
-    "goal_solver": GoalSolverConfig,
-    "estimator": EstimatorConfig,
-    "ball": BallModelParams,
-}
+@dataclass(frozen=True)
+class PlannerNodeConfig:
+    seed: int = 0  #: seed of the goal draws
+    model_path: str = str(DEFAULT_WAM_MJCF)  #: arm MJCF (by path: no sim_bridge in the lab)
+    arm_state_timeout_s: float = 10.0  #: lockstep: wait this long for the driver's state of a frame's tick
+    #: Realtime: trajectories also start >= the sim clock when planning begins + this (the core's
+    #: min_lead_ns) [ns]. Rendering, vision and transport take real time there, so a frame can reach the
+    #: planner late; a plan started only latency_ns after it would reach the driver after its start, be
+    #: spliced off the plan it was made for, and be refused.
+    realtime_lead_ns: int = 0
+
+    def __post_init__(self) -> None:
+        value = self.realtime_lead_ns
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 500_000_000:
+            raise ValueError(f"planner.realtime_lead_ns: expected an integer in [0, 500 ms], got {value!r}")
 
 
-def _build(cls: type, table: Any, where: str) -> Any:
-    if not isinstance(table, dict):
-        raise ValueError(f"{where}: expected a table, got {type(table).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in table.items():
-        name = f"{where}.{key}"
-        if key not in fields:
-            raise ValueError(f"{name}: unknown key (known: {', '.join(sorted(fields))})")
-        hint = hints[key]
-        if cls is PlannerConfig and key in _SUBTABLES:
-            kwargs[key] = _build(_SUBTABLES[key], value, name)
-        else:
-            kwargs[key] = _convert(hint, value, name)
-    try:
-        return cls(**kwargs)
-    except ValueError as exc:
-        msg = str(exc)
-        raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from exc
-
-
-def _convert(hint: Any, value: Any, name: str) -> Any:
-    """Check a TOML value against a field's type hint and convert (lists to tuples, ints to floats)."""
-    origin = typing.get_origin(hint)
-    if origin in (types.UnionType, typing.Union):
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        if value is None:
-            return None
-        return _convert(args[0], value, name)
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if not isinstance(value, list | tuple):
-            raise ValueError(f"{name}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{name}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ValueError(f"{name}: expected {len(args)} values, got {len(value)}")
-        return tuple(_convert(a, v, f"{name}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{name}: expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{name}: expected an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{name}: expected a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name}: must be finite, got {value!r}")
-        return float(value)
-    raise ValueError(f"{name}: unsupported value {value!r}")  # pragma: no cover -- a field type we do not use
+def split_config(table: dict[str, Any]) -> tuple[PlannerNodeConfig, PlannerConfig]:
+    """The [planner] table holds the node's own keys and the core's PlannerConfig keys."""
+    table = dict(table)
+    node_keys = {f.name: table.pop(f.name) for f in dataclasses.fields(PlannerNodeConfig) if f.name in table}
+    return load_config(PlannerNodeConfig, node_keys, "planner"), PlannerConfig.from_toml(table)

@@ -1,4 +1,4 @@
-# ruff: noqa: N815  -- monogram field names (p_WH, goal_bounce_xy_W) are the project style (DESIGN.md 5)
+# ruff: noqa: N815  -- monogram field names (p_WH, goal_bounce_xy_W) are the project style (docs/architecture.md)
 """PlannerCore: the planner's pure core, fed by the node with observations and arm states.
 
 Per ball observation (``on_observation``): refuse it if it is NaN, out of order or from the future;

@@ -1,4 +1,4 @@
-# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (DESIGN.md 5)
+# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (docs/architecture.md)
 """Ball state estimator: an extended Kalman filter (filterpy) on stamped 3-D ball positions in W.
 
 State x = (p_WB [m], v_WB [m/s]) of the ball centre in the world frame W at the stamp of the last

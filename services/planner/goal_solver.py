@@ -1,5 +1,5 @@
-# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (DESIGN.md 5)
-"""Goal parameters of the hitting movement (Muelling & Peters 2009, section 3.2; DESIGN.md section 7).
+# ruff: noqa: N815  -- monogram field names (p_WB, v_WB, O_W) are the project style (docs/architecture.md)
+"""Goal parameters of the hitting movement (Muelling & Peters 2009, section 3.2; docs/reference.md 4.2).
 
 From the virtual hitting point p_e, the incoming ball velocity I and a chosen return (bounce point
 (x_b, y_b) on the opponent's court, net-crossing height z_n), compute

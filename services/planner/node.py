@@ -18,58 +18,20 @@ import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from interfaces import keys
 from interfaces.messages import BallObservation, Clock, JointTrajectory, WamState
 from runtime.deployment import build
+from runtime.lockstep import state_at_or_before
 from runtime.service import Service, run_node
-from services.arm_model import DEFAULT_WAM_MJCF, load_arm_model
-from services.planner.config import PlannerConfig
+from services.arm_model import load_arm_model
+from services.planner.config import PlannerConfig, PlannerNodeConfig, split_config
 from services.planner.core import PlannerCore
 
-CONTROL_PERIOD_NS = 2_000_000
 #: Realtime: an observation this far behind the clock is skipped (a backlog after a stall is no use).
 STALE_OBSERVATION_NS = 100_000_000
-
-
-@dataclass(frozen=True)
-class PlannerNodeConfig:
-    seed: int = 0  #: seed of the goal draws
-    model_path: str = str(DEFAULT_WAM_MJCF)  #: arm MJCF (by path: no sim_bridge in the lab)
-    arm_state_timeout_s: float = 10.0  #: lockstep: wait this long for the driver's state of a frame's tick
-    #: Realtime: trajectories also start >= the sim clock when planning begins + this (the core's
-    #: min_lead_ns) [ns]. Rendering, vision and transport take real time there, so a frame can reach the
-    #: planner late; a plan started only latency_ns after it would reach the driver after its start, be
-    #: spliced off the plan it was made for, and be refused.
-    realtime_lead_ns: int = 0
-
-    def __post_init__(self) -> None:
-        value = self.realtime_lead_ns
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 500_000_000:
-            raise ValueError(f"planner.realtime_lead_ns: expected an integer in [0, 500 ms], got {value!r}")
-
-
-def split_config(table: dict[str, Any]) -> tuple[PlannerNodeConfig, PlannerConfig]:
-    """The [planner] table holds the node's own keys and the core's PlannerConfig keys."""
-    table = dict(table)
-    node_keys = {k: table.pop(k) for k in ("seed", "model_path", "arm_state_timeout_s", "realtime_lead_ns")
-                 if k in table}
-    return PlannerNodeConfig(**node_keys), PlannerConfig.from_toml(table)
-
-
-def arm_state_for(states: deque[WamState], t_f: int) -> WamState | None:
-    """The WamState of the last control tick at or before t_f (None if it has not arrived)."""
-    tick = t_f - t_f % CONTROL_PERIOD_NS
-    best = None
-    for s in states:
-        if s.stamp_ns <= tick and (best is None or s.stamp_ns > best.stamp_ns):
-            best = s
-    newest = max((s.stamp_ns for s in states), default=-1)
-    return best if newest >= tick else None
 
 
 class PlannerNode:
@@ -106,7 +68,7 @@ class PlannerNode:
         deadline = time.monotonic() + self.node_config.arm_state_timeout_s
         with self._states_cond:
             while True:
-                state = arm_state_for(self._states, t_f)
+                state = state_at_or_before(self._states, t_f)
                 if state is not None or not self.lockstep:
                     return state if state is not None else (self._states[-1] if self._states else None)
                 remaining = deadline - time.monotonic()

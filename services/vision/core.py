@@ -1,7 +1,7 @@
 """VisionCore: frame sets in, one 3-D ball observation (or an explicit "not seen" and why) out.
 
-Pure (DESIGN section 2): no Zenoh, no threads, no clock reads. Time is the frames' capture stamps, so the
-same frame sets give the same observations, in lockstep, in realtime and in tests.
+Pure (docs/architecture.md, "Layers"): no Zenoh, no threads, no clock reads. Time is the frames' capture
+stamps, so the same frame sets give the same observations, in lockstep, in realtime and in tests.
 
 Per frame set: every camera's image is checked against its calibration, the ball is searched in a window
 around the pixel where the tracked ball should be (last 3-D fix, flown on by its velocity and gravity,
@@ -9,8 +9,8 @@ projected; the whole image when there is no track or the window is empty), the d
 triangulated and gated by their reprojection residuals. A frame set answered "not seen" says why: which
 cameras saw nothing and what their detectors made of it, or which gate refused the point.
 
-The node on top (the lead's) decodes CameraFrame payloads with `decode_frame`, groups them by seq with
-`FrameSetAssembler`, calls `process` and publishes `Observation.to_message(seq)`.
+The node on top (services/vision/node.py) decodes CameraFrame payloads with `decode_frame`, groups them by
+seq with `FrameSetAssembler`, calls `process` and publishes `Observation.to_message(seq)`.
 """
 
 from __future__ import annotations

@@ -9,15 +9,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from interfaces.messages import CONTROL_PERIOD_NS, N_JOINTS
+from runtime.config import load_config
 from services.arm_model import DEFAULT_WAM_MJCF
+from services.wam_driver.backends.registry import backend_names
 
-N_JOINTS = 7
-
-#: RL joint PD gains (shared/reference/barrett_wam.md, 1.3, `initializeWAM.m`): Kp [N m/rad].
+#: RL joint PD gains (docs/reference.md 1.3, `initializeWAM.m`): Kp [N m/rad].
 RL_KP = (200.0, 300.0, 100.0, 50.0, 10.0, 10.0, 2.5)
 #: RL joint PD gains: Kd [N m s/rad].
 RL_KD = (7.0, 15.0, 5.0, 2.5, 0.3, 0.3, 0.075)
@@ -27,7 +28,7 @@ RL_KD = (7.0, 15.0, 5.0, 2.5, 0.3, 0.3, 0.075)
 class DriverConfig:
     """Control period, gains, safety thresholds and backend of the WAM driver (SI units, ns for time)."""
 
-    control_period_ns: int = 2_000_000  #: one tick [ns]: 500 Hz, as the RL setup and libbarrett run
+    control_period_ns: int = CONTROL_PERIOD_NS  #: one tick [ns]: 500 Hz, as the RL setup and libbarrett run
     backend: str = "fake"  #: backend name in the registry (services.wam_driver.backends)
     backend_options: Mapping[str, Any] = field(default_factory=dict)  #: passed to the backend as keywords
     model_path: Path = DEFAULT_WAM_MJCF  #: arm MJCF for Pinocchio (by path: no sim_bridge in the lab)
@@ -58,8 +59,6 @@ class DriverConfig:
 
     def __post_init__(self) -> None:
         _check_int(self, "control_period_ns", lo=100_000, hi=100_000_000)
-        from services.wam_driver.backends import backend_names  # here: the registry imports this module
-
         if not isinstance(self.backend, str) or self.backend not in backend_names():
             raise ValueError(f"wam_driver config key 'backend': {self.backend!r} is not a backend "
                              f"(known: {', '.join(backend_names())})")
@@ -87,13 +86,7 @@ class DriverConfig:
     @classmethod
     def from_toml(cls, table: Mapping[str, Any]) -> DriverConfig:
         """Build from the `[wam_driver]` table of a deployment's TOML file; unknown keys are refused."""
-        if not isinstance(table, Mapping):
-            raise ValueError(f"wam_driver config: expected a table, got {type(table).__name__}")
-        known = {f.name for f in fields(cls)}
-        for key in table:
-            if key not in known:
-                raise ValueError(f"wam_driver config key {key!r}: unknown key (known: {', '.join(sorted(known))})")
-        return cls(**dict(table))
+        return load_config(cls, table, "wam_driver")
 
 
 def _joint_vector(key: str, value: Any) -> tuple[float, ...]:

@@ -4,8 +4,9 @@ Loop: wait for the arm's next state (the backend is clocked by the arm), take in
 arrived, tick the core, write its torque, publish WamState every tick and WamStatus at 10 Hz and on every
 change. If no state comes for `state_timeout_ns` of wall time (realtime), the core is ticked at the
 extrapolated time, its state watchdog trips, and no torque is sent; when states come back (a stall, not a
-dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. In
-lockstep a tick that names a trajectory the driver does not hold yet waits for it (docs/interfaces.md).
+dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. When the
+backend names a trajectory that must be in force before a state is answered (`Backend.command_barrier`: a
+lockstep simulation does, a real arm never), the loop waits for it.
 """
 
 from __future__ import annotations
@@ -31,8 +32,7 @@ class DriverNode:
         self.service = service
         self.lockstep = lockstep
         self.core = DriverCore(config)
-        options = {"service": service, "lockstep": lockstep} if config.backend == "sim" else {}
-        self.backend = create_backend(config, **options)
+        self.backend = create_backend(config, service=service, lockstep=lockstep)
         self._trajectories: queue.Queue[JointTrajectory] = queue.Queue()
         self._received_seq = -1
         self._received = threading.Condition()
@@ -76,7 +76,7 @@ class DriverNode:
                     last_stamp, last_wall = reading.stamp_ns, time.monotonic_ns()
                     core.on_state(reading.stamp_ns, reading.q, reading.qd)
                     now_ns = reading.stamp_ns
-                    required = getattr(backend, "required_trajectory_seq", None)
+                    required = backend.command_barrier()
                     if required is not None and not self._wait_for_trajectory(required):
                         service.warning("lockstep: trajectory never arrived", seq=required)
                 elif last_stamp is None or self.lockstep:

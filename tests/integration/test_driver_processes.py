@@ -44,7 +44,7 @@ class Recorder:
 def start_stack(tmp_path, port):
     cfg = write_config(tmp_path, port, CONFIG)
     procs = Processes(tmp_path)
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     s = session(port)
     wait_alive(s, "router")
     rec = Recorder(s)

@@ -20,7 +20,7 @@ def test_credentials_and_torque_acl(tmp_path):
     cfg = tmp_path / "secure.toml"
     cfg.write_text(f'[router]\nlisten = ["tcp/127.0.0.1:{port}"]\ncredentials_file = "credentials.txt"\nacl = true\n')
     procs = Processes(tmp_path)
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     endpoint = (f"tcp/127.0.0.1:{port}",)
 
     def login(user: str, password: str) -> zenoh.Session:

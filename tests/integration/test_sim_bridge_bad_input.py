@@ -51,7 +51,7 @@ render = false
 seed = 3
 """)
     procs = Processes(tmp_path)
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     s = session(port)
     outcomes, states = [], []
     s.declare_subscriber(keys.SIM_OUTCOME,

@@ -31,7 +31,7 @@ duration_s = {SIM_SECONDS}
 wait_for = ["wam_driver"]
 """)
     procs = Processes(tmp_path)
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     s = session(port)
     got = {"states": [], "frames": [], "truth": []}
     lock = threading.Lock()
@@ -56,7 +56,8 @@ wait_for = ["wam_driver"]
             got["truth"].append((msg.stamp_ns, *msg.p_WB, *msg.v_WB))
 
     token = s.liveliness().declare_token("tt/alive/wam_driver")  # this test plays the driver
-    subs = [s.declare_subscriber(keys.SIM_WAM_STATE, on_state),
+    subs = [s.declare_subscriber(keys.SIM_LOCKSTEP_TICK, lambda _sample: None),  # a lockstep driver listens to it
+            s.declare_subscriber(keys.SIM_WAM_STATE, on_state),
             s.declare_subscriber(keys.SIM_CAMERA_FRAME, on_frame),
             s.declare_subscriber(keys.SIM_BALL_TRUTH, on_truth)]
     try:

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from runtime.inprocess import InProcessStack
+from tt.inprocess import InProcessStack
 
 from .bus_harness import REPO
 
@@ -25,7 +25,7 @@ MIN_RETURNED = 17
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "bench", "--balls", str(BALLS), "--seed", str(SEED),
+    proc = subprocess.run([sys.executable, "-m", "tt.cli", "bench", "--balls", str(BALLS), "--seed", str(SEED),
                            "--mode", "lockstep", "--ball-source", "vision", "--out", str(out)], cwd=REPO,
                           capture_output=True, text=True, timeout=1200, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     return proc, out

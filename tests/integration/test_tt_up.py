@@ -41,7 +41,7 @@ services = ["sim_bridge"]
 
 def start_up(cfg, *args: str) -> subprocess.Popen:
     """`tt up` with `args` (e.g. `--no-record`: tests never write into the checkout's out/)."""
-    return subprocess.Popen([sys.executable, "-m", "runtime.cli", "up", "--config", str(cfg), *args], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "tt.cli", "up", "--config", str(cfg), *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
@@ -153,7 +153,7 @@ def test_a_service_stops_cleanly_within_2_s_on_sigterm_and_sigint(tmp_path):
     port = free_port()
     cfg = write_config(tmp_path, port, CONFIG)
     procs = Processes(tmp_path)
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     s = session(port)
     try:
         wait_alive(s, "router")

@@ -47,7 +47,7 @@ def sim_service(tmp_path_factory):
     port = free_port()
     cfg = write_config(tmp, port, '[sim_bridge]\nmode = "realtime"\nrender = false\n')
     procs = Processes(tmp)
-    procs.start("router", "runtime.router", "--config", str(cfg))
+    procs.start("router", "tt.router", "--config", str(cfg))
     service = None
     try:
         probe = session_when_up(port)

@@ -132,7 +132,7 @@ def test_table_bounce_reduces_tangential_speed_like_the_reference(ball):
         if v_in is not None and ball.d.ncon == 0:
             break
     ratio = ball.v[1] / v_in[1]
-    assert 0.6 < ratio < 0.8  # reference multipliers 0.68-0.72 (shared/reference/table_tennis.md 2.2)
+    assert 0.6 < ratio < 0.8  # reference multipliers 0.68-0.72 (docs/reference.md 2.2)
     assert 0.8 < -ball.v[2] / v_in[2] < 0.95
 
 

@@ -7,11 +7,11 @@ import pytest
 
 from runtime.bus import BusConfig, RouterConfig
 from runtime.deployment import ConfigError, build, bus_config, load_deployment
-from runtime.up import UpConfig
-from services.planner.node import split_config
-from services.vision.node import VisionNodeConfig
+from services.planner.config import split_config
+from services.vision.config import VisionNodeConfig
 from services.wam_driver.config import DriverConfig
-from sim_bridge.node import SimBridgeConfig
+from sim_bridge.config import SimBridgeConfig
+from tt.up import UpConfig
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOYMENTS = ["configs/sim.toml", "configs/lab.toml", "configs/compose/sim.toml", "configs/compose/lab.toml"]
@@ -33,7 +33,7 @@ def test_shipped_deployments_parse(path, monkeypatch):
 
 @pytest.mark.parametrize("text,message", [
     ("[sim_bridge]\nmode = \"fast\"\n", "sim_bridge.mode: 'fast' is not one of"),
-    ("[sim_bridge]\nseeed = 1\n", r"\[sim_bridge\]: unknown key\(s\) \['seeed'\]"),
+    ("[sim_bridge]\nseeed = 1\n", r"sim_bridge\.seeed: unknown key"),
     ("[bus]\nconnect = [\"nowhere\"]\n", "bus.connect: 'nowhere' is not an endpoint"),
     ("[wam_driver]\nkp = [1, 2]\n", "kp"),
     ("[simbridge]\n", r"unknown table\(s\) \['simbridge'\]"),
@@ -51,7 +51,7 @@ def test_bad_deployment_is_refused_naming_the_key(tmp_path, text, message):
 
 
 @pytest.mark.parametrize("module", ["sim_bridge", "services.wam_driver", "services.vision", "services.planner",
-                                    "runtime.router"])
+                                    "tt.router"])
 def test_a_process_with_a_bad_config_stops_before_it_starts(tmp_path, module):
     import subprocess
     import sys
@@ -79,9 +79,9 @@ def test_realtime_priorities_come_from_the_scheduling_table(tmp_path):
 
 @pytest.mark.parametrize("text,message", [
     ("[scheduling]\nrealtime_priority = { wam_driver = 100 }\n", r"realtime_priority.wam_driver: expected 0 or"),
-    ("[scheduling]\nrealtime_priority = { wam_driver = true }\n", r"realtime_priority.wam_driver: expected 0 or"),
+    ("[scheduling]\nrealtime_priority = { wam_driver = true }\n", r"realtime_priority.wam_driver: expected an integer"),
     ("[scheduling]\nrealtime_priority = { driver = 50 }\n", "expected a table of service = priority"),
-    ("[scheduling]\npriority = 5\n", r"\[scheduling\]: unknown key\(s\) \['priority'\]"),
+    ("[scheduling]\npriority = 5\n", r"scheduling\.priority: unknown key"),
 ])
 def test_a_bad_scheduling_table_is_refused_naming_the_key(tmp_path, text, message):
     from runtime.deployment import realtime_priority
@@ -94,7 +94,7 @@ def test_a_bad_scheduling_table_is_refused_naming_the_key(tmp_path, text, messag
 
 
 def test_the_planners_realtime_lead_is_a_node_key_and_checked():
-    from services.planner.node import PlannerNodeConfig
+    from services.planner.config import PlannerNodeConfig
 
     node, core = split_config({"latency_ns": 24_000_000, "realtime_lead_ns": 30_000_000})
     assert node.realtime_lead_ns == 30_000_000 and core.latency_ns == 24_000_000 and core.min_lead_ns == 0
@@ -108,7 +108,7 @@ def test_tt_stack_reports_the_cpu_time_of_its_processes(tmp_path):
     import sys
     import time
 
-    from runtime.up import Stack
+    from tt.up import Stack
 
     stack = Stack(tmp_path / "unused.toml", {})
     busy = subprocess.Popen([sys.executable, "-c", "import time\nt = time.process_time()\n"

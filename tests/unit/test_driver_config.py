@@ -48,24 +48,25 @@ def test_from_toml_reads_a_deployment_table():
     ({"kpp": [1] * 7}, "kpp", "unknown key"),
     ({"kp": [1] * 6}, "kp", "expected 7 numbers"),
     ({"kd": [1, 1, 1, 1, 1, 1, -1]}, "kd", "joint 7"),
-    ({"kp": "200"}, "kp", "expected 7 numbers"),
+    ({"kp": "200"}, "kp", "expected a list"),
     ({"kd": [1, 1, 1, 1, 1, 1, float("nan")]}, "kd", "finite"),
     ({"control_period_ns": 2.0e6}, "control_period_ns", "expected an integer"),
     ({"control_period_ns": 0}, "control_period_ns", "outside"),
     ({"state_timeout_ns": 1_000_000}, "state_timeout_ns", "outside"),
     ({"splice_q_tol_rad": -1e-3}, "splice_q_tol_rad", "outside"),
-    ({"splice_qd_tol_rad_s": "0.01"}, "splice_qd_tol_rad_s", "expected a finite number"),
+    ({"splice_qd_tol_rad_s": "0.01"}, "splice_qd_tol_rad_s", "expected a number"),
     ({"tau_ff_fraction": 0.0}, "tau_ff_fraction", "outside"),
     ({"tau_ff_fraction": 1.5}, "tau_ff_fraction", "outside"),
-    ({"hold_decel_rad_s2": True}, "hold_decel_rad_s2", "expected a finite number"),
+    ({"hold_decel_rad_s2": True}, "hold_decel_rad_s2", "expected a number"),
+    ({"hold_decel_rad_s2": float("inf")}, "hold_decel_rad_s2", "finite"),
     ({"backend": "sym"}, "backend", "is not a backend"),
     ({"backend_options": [1, 2]}, "backend_options", "table"),
     ({"model_path": 3}, "model_path", "expected a path"),
 ])
 def test_bad_values_name_their_key(table, key, words):
-    with pytest.raises(ValueError, match=rf"'{key}'.*{words}|{words}.*'{key}'") as info:
+    with pytest.raises(ValueError, match=rf"\b{key}\b.*{words}") as info:
         DriverConfig.from_toml(table)
-    assert f"'{key}'" in str(info.value)
+    assert key in str(info.value)
 
 
 def test_direct_construction_is_validated_too():
@@ -74,5 +75,5 @@ def test_direct_construction_is_validated_too():
 
 
 def test_not_a_table():
-    with pytest.raises(ValueError, match="expected a table"):
+    with pytest.raises(ValueError, match=r"\[wam_driver\] must be a table"):
         DriverConfig.from_toml([("kp", 1)])

@@ -15,7 +15,6 @@ from interfaces.codec import INT64_MAX, DecodeError, FieldError, FieldSpec, Mess
 from interfaces.messages import (
     MAX_SEGMENTS,
     MESSAGES,
-    Ack,
     ArmState,
     BallObservation,
     BallTruth,
@@ -24,6 +23,7 @@ from interfaces.messages import (
     Clock,
     JointTorque,
     JointTrajectory,
+    LockstepTick,
     Outcome,
     PlannerStatus,
     ServeCommand,
@@ -48,7 +48,7 @@ def examples() -> dict[type[Message], Message]:
         CameraCalibration(stamp_ns=0, camera="left", width=320, height=240,
                           K=[[300, 0, 160], [0, 300, 120], [0, 0, 1]], dist=np.zeros(5), R_CW=np.eye(3),
                           t_CW=[0, 0, 3]),
-        ArmState(stamp_ns=2_000_000, seq=1, q=Z7, qd=Z7, tau_applied=Z7, trajectory_seq=4),
+        ArmState(stamp_ns=2_000_000, seq=1, q=Z7, qd=Z7, tau_applied=Z7),
         JointTorque(stamp_ns=2_000_000, seq=1, tau=np.arange(7.0), brake=False),
         BallTruth(stamp_ns=5, ball_id=1, p_WB=[0.1, 1.2, 0.3], v_WB=[0, -5, 1], w_WB=[0, 0, 0], in_play=True),
         Outcome(stamp_ns=9, ball_id=1, outcome="returned", p_WL=[0.2, 0.9, 0.02], contact_time_ns=7,
@@ -62,7 +62,8 @@ def examples() -> dict[type[Message], Message]:
         JointTrajectory(stamp_ns=5, seq=1, segments=[segment(10**9), segment(10**9 + 500_000_000)]),
         WamState(stamp_ns=2, q=Z7, qd=Z7, tau=Z7, q_desired=Z7, tracking_error=Z7),
         WamStatus(stamp_ns=2, state="active", reason="", counters={"decode_errors": 0, "watchdog": 1}),
-        Ack(stamp_ns=5, service="vision", seq=3),
+        LockstepTick(stamp_ns=5, seq=3, trajectory_seq=None),
+        LockstepTick(stamp_ns=5, seq=3, trajectory_seq=7),
         ServiceCounters(stamp_ns=5, service="vision", counters={"tt_sim_camera_frame_in": 12}),
     ]
     return {type(m): m for m in msgs}
@@ -229,7 +230,7 @@ def test_example_round_trip(cls: type[Message]) -> None:
 def test_wire_format_is_a_plain_msgpack_map() -> None:
     raw = msgpack.unpackb(encode(arm))
     assert raw == {"v": 1, "type": "ArmState", "stamp_ns": 2_000_000, "seq": 1, "q": [0.0] * 7,
-                   "qd": [0.0] * 7, "tau_applied": [0.0] * 7, "trajectory_seq": 4}
+                   "qd": [0.0] * 7, "tau_applied": [0.0] * 7}
     assert msgpack.unpackb(encode(calib))["K"] == [[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]]
 
 
@@ -241,7 +242,7 @@ def test_integers_are_accepted_for_floats() -> None:
 
 def test_construction_validates() -> None:
     with pytest.raises(FieldError, match=r"^q: expected shape \(7,\), got \(6,\)"):
-        ArmState(stamp_ns=0, seq=0, q=np.zeros(6), qd=Z7, tau_applied=Z7, trajectory_seq=None)
+        ArmState(stamp_ns=0, seq=0, q=np.zeros(6), qd=Z7, tau_applied=Z7)
     with pytest.raises(FieldError, match=r"^tau\[2\]: not finite"):
         JointTorque(stamp_ns=0, seq=0, tau=[0, 0, math.nan, 0, 0, 0, 0], brake=False)
     with pytest.raises(FieldError, match="^seq: expected an integer"):
@@ -252,15 +253,15 @@ def test_construction_validates() -> None:
 
 def test_messages_are_frozen_and_own_their_arrays() -> None:
     q = np.zeros(7)
-    msg = ArmState(stamp_ns=0, seq=np.int64(3), q=q, qd=Z7, tau_applied=Z7, trajectory_seq=None)
+    msg = ArmState(stamp_ns=0, seq=np.int64(3), q=q, qd=Z7, tau_applied=Z7)
     q[0] = 1.0
     assert msg.q[0] == 0.0 and type(msg.seq) is int
     with pytest.raises(ValueError, match="read-only"):
         msg.q[0] = 2.0
     with pytest.raises(dataclasses.FrozenInstanceError):
         msg.seq = 4  # type: ignore[misc]
-    assert msg != ArmState(stamp_ns=0, seq=3, q=Z7 + 1, qd=Z7, tau_applied=Z7, trajectory_seq=None)
-    assert msg == ArmState(stamp_ns=0, seq=3, q=Z7, qd=Z7, tau_applied=Z7, trajectory_seq=None)
+    assert msg != ArmState(stamp_ns=0, seq=3, q=Z7 + 1, qd=Z7, tau_applied=Z7)
+    assert msg == ArmState(stamp_ns=0, seq=3, q=Z7, qd=Z7, tau_applied=Z7)
 
 
 def test_frame_image_view() -> None:

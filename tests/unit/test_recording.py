@@ -12,15 +12,14 @@ import pytest
 from interfaces import keys
 from interfaces.codec import encode
 from interfaces.messages import ArmState, BallTruth, Outcome
-from runtime.recording import Recorder, RecordingConfig, load_recording, render_video
 from sim_bridge.world import Q_COMFORT, WorldConfig
+from tt.recording import Recorder, RecordingConfig, load_recording, render_video
 
 TICK_NS = 2_000_000
 
 
 def arm(k: int, q: tuple[float, ...] = Q_COMFORT) -> bytes:
-    return encode(ArmState(stamp_ns=k * TICK_NS, seq=k, q=np.array(q), qd=np.zeros(7), tau_applied=np.zeros(7),
-                           trajectory_seq=None))
+    return encode(ArmState(stamp_ns=k * TICK_NS, seq=k, q=np.array(q), qd=np.zeros(7), tau_applied=np.zeros(7)))
 
 
 def ball(k: int, p_WB: tuple[float, float, float]) -> bytes:
@@ -35,8 +34,8 @@ def lines(path) -> list[dict]:
 def test_recorder_thins_keeps_the_window_and_counts_malformed_payloads(tmp_path):
     path = tmp_path / "rec" / "recording.jsonl"
     rec = Recorder(path, RecordingConfig(duration_s=0.1, keep_every=4), header={"config": "test"})
-    bad_arm = encode(ArmState(stamp_ns=0, seq=0, q=np.zeros(7), qd=np.zeros(7), tau_applied=np.zeros(7),
-                              trajectory_seq=None))[:-3]  # truncated
+    z7 = np.zeros(7)
+    bad_arm = encode(ArmState(stamp_ns=0, seq=0, q=z7, qd=z7, tau_applied=z7))[:-3]  # truncated
     rec.on_payload(keys.SIM_WAM_STATE, bad_arm)  # dropped; the next payload is decoded in its place
     rec.on_payload(keys.SIM_WAM_STATE, b"\x00not msgpack")
     rec.on_payload(keys.SIM_BALL_TRUTH, arm(0))  # an ArmState on the ball key: wrong type
@@ -161,7 +160,7 @@ def test_rendering_needs_arm_states(tmp_path):
     (["--no-record", "--record", "x"], "not allowed with argument --no-record"),
 ])
 def test_tt_up_refuses_bad_recording_flags_before_starting_anything(args, message, capsys):
-    from runtime.up import main
+    from tt.up import main
 
     with pytest.raises(SystemExit) as exit_:
         main(args)
@@ -170,7 +169,7 @@ def test_tt_up_refuses_bad_recording_flags_before_starting_anything(args, messag
 
 
 def test_tt_up_refuses_a_recording_directory_that_is_a_file(tmp_path, capsys):
-    from runtime.up import main
+    from tt.up import main
 
     not_a_dir = tmp_path / "file"
     not_a_dir.write_text("")

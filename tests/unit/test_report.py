@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from runtime.inprocess import BallRecord
-from runtime.report import summarize, timing_plots, vision_errors, wilson_interval
+from tt.inprocess import BallRecord
+from tt.report import summarize, timing_plots, vision_errors, wilson_interval
 
 MS = 1_000_000
 

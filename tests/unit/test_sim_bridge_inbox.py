@@ -3,6 +3,7 @@
 import numpy as np
 
 from interfaces.messages import JointTorque
+from runtime.lockstep import FrameBarrier
 from sim_bridge.node import _Inbox
 
 
@@ -11,7 +12,7 @@ def torque(seq: int, value: float, brake: bool = False) -> JointTorque:
 
 
 def test_the_newest_answer_at_or_before_the_tick_is_taken_and_older_ones_dropped():
-    inbox = _Inbox()
+    inbox = _Inbox(FrameBarrier(0))
     assert inbox.take_answer(5) is None  # nothing yet: the caller brakes
     for seq in (3, 4, 6):
         inbox.on_torque("k", torque(seq, float(seq)))
@@ -25,6 +26,6 @@ def test_the_newest_answer_at_or_before_the_tick_is_taken_and_older_ones_dropped
 
 
 def test_a_brake_answer_is_none():
-    inbox = _Inbox()
+    inbox = _Inbox(FrameBarrier(0))
     inbox.on_torque("k", torque(0, 1.0, brake=True))
     assert inbox.take_answer(0) == (0, None)

@@ -89,7 +89,7 @@ def test_rl_right_posture_puts_the_racket_where_the_reference_says(mj):
     m, d = mj
     d.qpos[:7] = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
     mujoco.mj_forward(m, d)
-    # shared/reference/barrett_wam.md 1.6: (-0.394, -0.364, -0.920) in the RL frame, moved into W.
+    # docs/reference.md 1.6: (-0.394, -0.364, -0.920) in the RL frame, moved into W.
     np.testing.assert_allclose(d.site("racket").xpos, [0.394, -2.156, -0.010], atol=1e-3)
 
 

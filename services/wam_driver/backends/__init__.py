@@ -19,8 +19,10 @@ from services.wam_driver.backends.base import (
     JointReading,
     LifecycleError,
 )
+from services.wam_driver.backends.registry import BACKENDS, backend_names, register_backend
 
 if TYPE_CHECKING:
+    from runtime.service import Service
     from services.wam_driver.config import DriverConfig
 
 __all__ = [
@@ -35,31 +37,20 @@ __all__ = [
     "register_backend",
 ]
 
-_REGISTRY: dict[str, str] = {
-    "fake": "services.wam_driver.backends.fake:FakeBackend",
-    "barrett": "services.wam_driver.backends.barrett:BarrettBackend",
-    "sim": "services.wam_driver.backends.sim:SimBackend",
-}
+def create_backend(config: DriverConfig, *, service: Service | None = None, lockstep: bool = False,
+                   **overrides: Any) -> Backend:
+    """The backend `config.backend`, built with `config.backend_options` (updated by `overrides`).
 
-
-def backend_names() -> tuple[str, ...]:
-    """Names a config may use for `backend`."""
-    return tuple(_REGISTRY)
-
-
-def register_backend(name: str, target: str) -> None:
-    """Add a backend as "package.module:ClassName" (imported lazily by create_backend)."""
-    if not name or ":" not in target:
-        raise ValueError(f"register_backend: need a name and a 'module:Class' target, got {name!r}, {target!r}")
-    _REGISTRY[name] = target
-
-
-def create_backend(config: DriverConfig, **overrides: Any) -> Backend:
-    """The backend `config.backend`, built with `config.backend_options` (updated by `overrides`)."""
+    `service` and `lockstep` (the node's bus session and run mode) go only to a backend that talks over
+    the bus (`Backend.needs_bus`, the simulated arm); the others never see them.
+    """
     try:
-        target = _REGISTRY[config.backend]
+        target = BACKENDS[config.backend]
     except KeyError:
-        raise ValueError(f"unknown backend {config.backend!r} (known: {', '.join(_REGISTRY)})") from None
+        raise ValueError(f"unknown backend {config.backend!r} (known: {', '.join(BACKENDS)})") from None
     module_name, class_name = target.split(":")
     cls = getattr(importlib.import_module(module_name), class_name)
-    return cls(config, **{**config.backend_options, **overrides})
+    options = {**config.backend_options, **overrides}
+    if cls.needs_bus:
+        options.update(service=service, lockstep=lockstep)
+    return cls(config, **options)

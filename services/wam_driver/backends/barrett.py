@@ -23,6 +23,7 @@ from pathlib import Path
 
 from numpy.typing import ArrayLike
 
+from interfaces.messages import CONTROL_PERIOD_NS
 from services.wam_driver.backends.base import Backend, BackendUnavailableError
 from services.wam_driver.config import DriverConfig
 
@@ -38,9 +39,9 @@ class BarrettBackend(Backend):
                  libbarrett_config: str = str(DEFAULT_LIBBARRETT_CONFIG)) -> None:
         """can_interface: SocketCAN name of the WAM's bus; libbarrett: path of libbarrett.so (default: search)."""
         super().__init__()
-        if config.control_period_ns != 2_000_000:
-            raise ValueError("barrett backend: the WAM's pucks run at 500 Hz; control_period_ns must be 2000000, "
-                             f"got {config.control_period_ns}")
+        if config.control_period_ns != CONTROL_PERIOD_NS:
+            raise ValueError(f"barrett backend: the WAM's pucks run at 500 Hz; control_period_ns must be "
+                             f"{CONTROL_PERIOD_NS}, got {config.control_period_ns}")
         self.can_interface = can_interface
         self.libbarrett = libbarrett
         self.libbarrett_config = Path(libbarrett_config)

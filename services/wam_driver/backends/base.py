@@ -21,12 +21,13 @@ core, so they are the same in simulation and in the lab. A backend only checks t
 from __future__ import annotations
 
 import abc
-from typing import NamedTuple, Self
+from typing import ClassVar, NamedTuple, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-N_JOINTS = 7
+from interfaces.messages import N_JOINTS
+
 BACKEND_STATES = ("closed", "open", "active")
 
 
@@ -55,6 +56,9 @@ class Backend(abc.ABC):
 
     #: Registry name ('fake', 'sim', 'barrett'); error messages use it.
     name: str = "backend"
+    #: Whether the backend talks to its arm over the node's own bus session (the simulated arm does); such a
+    #: backend is built with `service=` and `lockstep=` (create_backend), the others never see them.
+    needs_bus: ClassVar[bool] = False
 
     def __init__(self) -> None:
         self._state = "closed"
@@ -113,6 +117,12 @@ class Backend(abc.ABC):
         """
         self._require("wait_for_state", "open", "active")
         return True
+
+    def command_barrier(self) -> int | None:
+        """The seq of the trajectory the driver must hold before it answers the state just read, or None:
+        answer at once. An arm clocked by a lockstep simulation names one (runtime/lockstep.py), so that a
+        seed gives the same run every time; a real arm never does, and this default is its answer."""
+        return None
 
     def write(self, tau: ArrayLike) -> np.ndarray:
         """Send joint torques tau [N m] for the next control period; returns the torques actually sent."""

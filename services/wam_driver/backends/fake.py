@@ -14,11 +14,12 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
 
+from interfaces.messages import N_JOINTS
 from services.arm_model import ArmModel, load_arm_model
-from services.wam_driver.backends.base import N_JOINTS, Backend
+from services.wam_driver.backends.base import Backend
 from services.wam_driver.config import DriverConfig
 
-#: The RL default rest posture "RIGHT" [rad] (shared/reference/barrett_wam.md, 1.6), where the fake starts.
+#: The RL default rest posture "RIGHT" [rad] (docs/reference.md 1.6), where the fake starts.
 Q_REST_RIGHT = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
 
 

@@ -2,9 +2,10 @@
 
 sim_bridge publishes the arm's state once per control tick (ArmState on tt/sim/wam/state) and applies the
 JointTorque that answers it (tt/sim/wam/torque, same seq). The backend is clocked by those ticks:
-`wait_for_state` returns when a new tick has arrived, `read` gives it, `write` answers it. In lockstep the
-tick also names the trajectory the driver must hold before answering (`required_trajectory_seq`); the
-node enforces that barrier, since the backend knows nothing about trajectories.
+`wait_for_state` returns when a new tick has arrived, `read` gives it, `write` answers it. In lockstep a
+LockstepTick of the same seq (tt/sim/lockstep/tick) names the trajectory the driver must hold before it
+answers; a tick is ready only with both, and `command_barrier()` hands that seq to the driver, which knows
+nothing of the simulator (runtime/lockstep.py).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from interfaces import keys
-from interfaces.messages import ArmState, JointTorque
+from interfaces.messages import ArmState, JointTorque, LockstepTick
 from services.wam_driver.backends.base import Backend, BackendUnavailableError
 
 if TYPE_CHECKING:
@@ -29,6 +30,7 @@ class SimBackend(Backend):
     """The arm of sim_bridge, through the node's bus session."""
 
     name = "sim"
+    needs_bus = True
 
     def __init__(self, config: DriverConfig, *, service: Service | None = None, first_state_timeout_s: float = 30.0,
                  lockstep: bool = False) -> None:
@@ -45,12 +47,24 @@ class SimBackend(Backend):
         # realtime answers the newest tick, since a stale one is of no use.
         self._queue: deque[ArmState] = deque()
         self._current: ArmState | None = None
+        self._barriers: dict[int, int | None] = {}  # lockstep: tick seq -> trajectory seq it needs
+        self._barrier: int | None = None  # lockstep: that of the tick last read
         self._publisher: Any = None
 
-    @property
-    def required_trajectory_seq(self) -> int | None:
-        """Lockstep barrier of the tick last read: the trajectory the driver must hold to answer it."""
-        return None if self._current is None else self._current.trajectory_seq
+    def command_barrier(self) -> int | None:
+        """Lockstep: the trajectory the driver must hold to answer the tick last read (None in realtime)."""
+        return self._barrier
+
+    def _on_tick(self, _key: str, msg: LockstepTick) -> None:
+        with self._cond:
+            self._barriers[msg.seq] = msg.trajectory_seq
+            self._cond.notify_all()
+
+    def _tick_ready(self) -> bool:
+        """(under the lock) Whether a tick newer than the last read is here; lockstep: with its LockstepTick."""
+        if self._lockstep:
+            return bool(self._queue) and self._queue[0].seq in self._barriers
+        return self._latest is not None and self._latest.seq != self._read_seq
 
     def _on_state(self, _key: str, msg: ArmState) -> None:
         with self._cond:
@@ -63,6 +77,8 @@ class SimBackend(Backend):
 
     def _open(self) -> None:
         self._publisher = self._service.publisher(keys.SIM_WAM_TORQUE, block=self._lockstep)
+        if self._lockstep:  # before the state: sim_bridge starts once both are matched
+            self._service.subscribe(keys.SIM_LOCKSTEP_TICK, self._on_tick)
         self._service.subscribe(keys.SIM_WAM_STATE, self._on_state)
         if self._lockstep:
             return  # the first tick comes only once the driver is on the bus (sim_bridge waits for it)
@@ -79,7 +95,7 @@ class SimBackend(Backend):
         self._require("wait_for_state", "open", "active")
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while not self._queue if self._lockstep else (self._latest is None or self._latest.seq == self._read_seq):
+            while not self._tick_ready():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
@@ -89,6 +105,8 @@ class SimBackend(Backend):
     def _read(self) -> tuple[int, np.ndarray, np.ndarray]:
         with self._cond:
             msg = self._queue.popleft() if self._lockstep and self._queue else self._latest
+            if self._lockstep and msg is not None:
+                self._barrier = self._barriers.pop(msg.seq, None)
         assert msg is not None  # open() or wait_for_state() saw a state
         self._current = msg
         self._read_seq = msg.seq

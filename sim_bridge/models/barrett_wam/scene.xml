@@ -1,8 +1,9 @@
 <!--
   The table tennis world: hanging Barrett WAM with racket (wam7.xml), ITTF table, net, floor, ball, cameras.
-  World frame W (DESIGN section 5): origin at the centre of the playing surface, z = 0 on the surface,
-  y from the robot's end (y < 0) to the opponent's end (y > 0), x to the robot's right, floor at z = -0.76.
-  Numbers and their sources: README.md, steps 10-16.
+  World frame W (docs/architecture.md, "Frames and conventions"): origin at the centre of the playing
+  surface, z = 0 on the surface, y from the robot's end (y < 0) to the opponent's end (y > 0), x to the
+  robot's right, floor at z = -0.76.
+  Numbers and their sources: README.md, steps 10-17.
 -->
 <mujoco model="table_tennis_wam">
   <compiler angle="radian" autolimits="true"/>

@@ -1,7 +1,7 @@
 <!--
   Barrett WAM 7-DoF (wrist version, "wam7w") with a table tennis racket, hanging from the ceiling.
-  Every number below is derived in README.md (steps 1-9) from ../../../../shared/reference/barrett_wam.md
-  (copied facts in README.md so the model folder stands alone). Body frame of wam_link<i> = standard DH
+  Every number below is derived in README.md (steps 1-9) from the facts in ../../../docs/reference.md
+  (section 1, each with its public source). Body frame of wam_link<i> = standard DH
   frame i (Spong convention, A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)); the joint i axis is z_{i-1}
   written in frame i. Names are a stable interface: wam_base, wam_j1..wam_j7, site flange, site racket,
   geom racket_face.

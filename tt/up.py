@@ -5,7 +5,7 @@ one's liveliness token, prefixes and streams their logs, and prints each referee
 return rate. Ctrl-C (or SIGTERM) stops all of them cleanly; if one of them dies, the others are stopped
 and `tt up` exits with a message naming it.
 
-It also records the first seconds of sim time (arm, ball, outcomes; runtime/recording.py) and, once the
+It also records the first seconds of sim time (arm, ball, outcomes; tt/recording.py) and, once the
 stack has stopped, renders that recording into an mp4 from the spectator camera (`--record DIR`,
 `--record-seconds S`, `--no-record`).
 """
@@ -25,27 +25,40 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from interfaces import keys
-from runtime.bus import config_from_table
-from runtime.deployment import DEFAULT_CONFIG, SERVICES, ConfigError, build, bus_config, load_deployment
-from runtime.recording import RECORDING_FILE, VIDEO_FILE, Recorder, RecordingConfig, load_recording, render_video
-from runtime.recording import subscribe as subscribe_recorder
+from interfaces import graph, keys
+from runtime.config import load_config
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
 from runtime.service import make_logger
+from tt.recording import RECORDING_FILE, VIDEO_FILE, Recorder, RecordingConfig, load_recording, render_video
+from tt.recording import subscribe as subscribe_recorder
 
 
 @dataclass(frozen=True)
 class UpConfig:
-    services: tuple[str, ...] = tuple(SERVICES)  #: which services to start (those present in the checkout)
+    #: the deployment profile (interfaces/graph.py): `sim` starts the world and every service, `lab` all but
+    #: sim_bridge (the real arm and cameras)
+    profile: str = "sim"
+    #: start only these of the profile's services ([]: all of them); for trying one service at a time
+    services: tuple[str, ...] = ()
     ready_timeout_s: float = 60.0  #: how long a service may take to declare its liveliness token
 
     def __post_init__(self) -> None:
-        unknown = [s for s in self.services if s not in SERVICES]
+        if self.profile not in graph.PROFILES:
+            raise ValueError(f"up.profile: {self.profile!r} is not one of {graph.PROFILES}")
+        allowed = [s.name for s in graph.services_in(self.profile)]
+        unknown = [s for s in self.services if s not in allowed]
         if unknown:
-            raise ValueError(f"up.services: unknown service(s) {unknown}; known: {list(SERVICES)}")
+            raise ValueError(f"up.services: {unknown} are not services of profile {self.profile!r} {allowed}")
+        if not self.ready_timeout_s > 0:
+            raise ValueError(f"up.ready_timeout_s: must be positive, got {self.ready_timeout_s}")
+
+    def started(self) -> tuple[str, ...]:
+        """The services to start, in the graph's start order."""
+        return tuple(s.name for s in graph.services_in(self.profile) if not self.services or s.name in self.services)
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> UpConfig:
-        return config_from_table(cls, table, "up")
+        return load_config(cls, table, "up")
 
 
 def available(module: str) -> bool:
@@ -210,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from runtime.bus import open_session
 
-    stack.start("router", "runtime.router")
+    stack.start(graph.ROUTER, "tt.router")
     session = None
     stop_recording = None
     code = 0
@@ -239,9 +252,9 @@ def main(argv: list[str] | None = None) -> int:
                                f"{results['balls']} ({100 * rate:.0f} %)")
 
         session.declare_subscriber(keys.SIM_OUTCOME, on_outcome)
-        wanted = ["router"] + [s for s in up.services if available(SERVICES[s])]
+        wanted = ["router"] + [s for s in up.started() if available(graph.service(s).module)]
         for name in wanted[1:]:
-            stack.start(name, SERVICES[name])
+            stack.start(name, graph.service(name).module)
         for name in wanted:
             while not any(r.ok is not None for r in session.liveliness().get(keys.alive_key(name), timeout=0.5)):
                 # the query returns at once while no token exists: without a pause this loop (and the router
@@ -253,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
                 if time.monotonic() > deadline or stopping.is_set():
                     raise RuntimeError(f"{name} did not come up within {up.ready_timeout_s} s")
             stack.say("tt up", f"{name} is up")
-        missing = [s for s in up.services if not available(SERVICES[s])]
+        missing = [s for s in up.started() if not available(graph.service(s).module)]
         stack.say("tt up", "stack up: " + ", ".join(wanted) + (f" (not in this checkout: {', '.join(missing)})"
                                                              if missing else "") + "; Ctrl-C stops it")
         while not stopping.is_set():

@@ -22,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from interfaces import keys
+from interfaces import graph, keys
 from runtime.bus import BusConfig, open_session
-from runtime.deployment import DEFAULT_CONFIG, SERVICES, ConfigError, load_deployment
-from runtime.inprocess import BallRecord, InProcessStack
-from runtime.report import summarize, timing_plots, write_results
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
 from runtime.service import query_counters
-from runtime.up import Stack
-from sim_bridge.node import SimBridgeConfig
+from sim_bridge.config import SimBridgeConfig
+from tt.inprocess import BallRecord, InProcessStack
+from tt.report import summarize, timing_plots, write_results
+from tt.up import Stack
 
 
 def free_port() -> int:
@@ -171,11 +171,11 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
     if args.serve_protocol:
         sim_args += ["--serve-protocol", args.serve_protocol]
     extra = {"router": ["-l", endpoint], "sim_bridge": sim_args}
-    for name in ("wam_driver", "vision", "planner"):
-        extra[name] = ["-e", endpoint, "--run-mode", args.mode]
+    for svc in graph.services_in("sim")[1:]:  # after sim_bridge: they join the bench's router
+        extra[svc.name] = ["-e", endpoint, "--run-mode", args.mode]
     stack = Stack(args.config, extra, log_file=out / "stack.log")
     collector = Collector()
-    stack.start("router", "runtime.router")
+    stack.start(graph.ROUTER, "tt.router")
     session = None
     try:
         deadline = time.monotonic() + 60
@@ -187,8 +187,8 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                     raise
                 time.sleep(0.2)
         subs, probes = collector.attach(session)
-        for name, module in SERVICES.items():
-            stack.start(name, module)
+        for svc in graph.services_in("sim"):
+            stack.start(svc.name, svc.module)
         started, sim0, probes_sim_s = time.monotonic(), None, None
         progress: list[tuple[float, float]] = []  # (wall [s], sim [s]) since the first tick, for the RTF plot
         shown = 0
@@ -221,7 +221,7 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         wall = time.monotonic() - wall0
         cpu_s = {name: used - cpu0_s.get(name, 0.0) for name, used in stack.cpu_seconds().items()}
         counters = {}
-        for name in SERVICES:
+        for name in (svc.name for svc in graph.services_in("sim")):
             try:
                 counters[name] = query_counters(session, name)
             except TimeoutError:

@@ -1,10 +1,12 @@
-"""`tt topics`: every key of the bus with its direction, message type, fields and rate (also as JSON)."""
+"""`tt topics`: every key of the bus with its message type, publishers and subscribers (from interfaces.graph),
+fields and rate (also as JSON)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 
+from interfaces import graph
 from interfaces.keys import ALIVE, TOPICS
 
 
@@ -12,12 +14,14 @@ def describe() -> list[dict]:
     out = []
     for t in TOPICS:
         out.append({
-            "key": t.key, "message": t.message.TYPE, "publisher": t.publisher, "subscribers": list(t.subscribers),
+            "key": t.key, "message": t.message.TYPE, "publishers": graph.publisher_names(t.key),
+            "subscribers": graph.subscriber_names(t.key),
             "rate_hz": t.rate_hz, "description": t.description,
             "fields": [{"name": f.name, "kind": f.kind, "unit": f.unit, "frame": f.frame, "doc": f.doc}
                        for f in t.message.FIELDS],
         })
-    out.append({"key": ALIVE, "message": None, "publisher": "<service>", "subscribers": ["tt up", "tests"],
+    out.append({"key": ALIVE, "message": None, "publishers": graph.publisher_names(ALIVE),
+                "subscribers": graph.subscriber_names(ALIVE),
                 "rate_hz": None, "description": "liveliness token of each running service", "fields": []})
     return out
 
@@ -33,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for t in topics:
         rate = f"{t['rate_hz']:g} Hz" if t["rate_hz"] else "event"
-        print(f"{t['key']:32s} {t['message'] or '(token)':18s} {t['publisher']:11s} -> "
+        print(f"{t['key']:32s} {t['message'] or '(token)':18s} {', '.join(t['publishers']):24s} -> "
               f"{', '.join(t['subscribers']):24s} {rate:8s} {t['description']}")
         if args.fields:
             for f in t["fields"]:

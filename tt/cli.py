@@ -8,10 +8,10 @@ import sys
 
 #: command -> (module with a main(argv), one-line help)
 COMMANDS = {
-    "up": ("runtime.up", "start the stack (router + services) on loopback, stream logs, Ctrl-C stops it"),
-    "bench": ("runtime.bench", "serve N balls to the stack and measure it (report.md, results.json, plots)"),
-    "router": ("runtime.router", "run the bus's Zenoh router (with credentials and access control if set)"),
-    "topics": ("runtime.topics", "list every key, its message, publisher, subscribers, rate (--json, --fields)"),
+    "up": ("tt.up", "start the stack (router + services) on loopback, stream logs, Ctrl-C stops it"),
+    "bench": ("tt.bench", "serve N balls to the stack and measure it (report.md, results.json, plots)"),
+    "router": ("tt.router", "run the bus's Zenoh router (with credentials and access control if set)"),
+    "topics": ("tt.topics", "list every key, its message, publisher, subscribers, rate (--json, --fields)"),
     "calibrate": ("services.vision.calibrate_cli", "calibrate a real camera from checkerboard images "
                                                    "(OpenCV YAML); --export-sim writes the simulated ones"),
     "demo": ("sim_bridge.demo", "world only: serve balls at the arm holding its posture, write a video"),

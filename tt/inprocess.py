@@ -1,12 +1,13 @@
 """The whole stack in one process, in the same step order as the lockstep run over Zenoh.
 
-SimWorld, the vision core (or ground truth with noise), the planner core and the driver core, fed exactly
-as the lockstep protocol feeds the processes (docs/interfaces.md, "Lockstep"):
+SimWorld, the vision core (or ground truth with noise), the planner core and the driver core, fed in the
+step order of runtime/lockstep.py, the module the processes' nodes follow too:
 
-- tick k at t_k: first every frame set captured at t_f with t_f + L <= t_k goes through vision (or truth
-  plus noise) and the planner, which is given the driver's state of the last tick at or before t_f;
-  the trajectories it sends reach the driver; then the driver computes tick k from the arm's state at
-  t_k, and the world steps one control period with that torque (or its brakes).
+- tick k at t_k: first every frame set due at t_k (captured at t_f with t_f + L <= t_k) goes through
+  vision (or truth plus noise) and the planner, which is given the driver's state of the last tick at or
+  before t_f; the trajectories it sends reach the driver; then the driver computes tick k from the arm's
+  state at t_k, and the world steps one control period with its answer to tick k - torque_delay_ticks
+  (or its brakes).
 
 No Zenoh, no threads, no wall clock: for fast sweeps, tests and the check that the multi-process lockstep
 run gives the same outcome for every ball of the same seed.
@@ -19,26 +20,34 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from interfaces.messages import JointTrajectory
 from runtime.deployment import build, load_deployment
+from runtime.lockstep import FrameBarrier, answered_tick, check_latencies, state_at_or_before
 from services.arm_model import load_arm_model
+from services.planner.config import split_config
 from services.planner.core import PlannerCore, StatusReport
-from services.planner.node import split_config
+from services.vision.config import VisionNodeConfig
 from services.vision.core import VisionConfig, VisionCore
-from services.vision.node import VisionNodeConfig
 from services.wam_driver.config import DriverConfig
 from services.wam_driver.core import DriverCore
+from sim_bridge.config import SimBridgeConfig
 from sim_bridge.launcher import load_serve_file
-from sim_bridge.node import SimBridgeConfig
 from sim_bridge.referee import Outcome
 from sim_bridge.serving import ServeSchedule
 from sim_bridge.world import CameraRenderer, SimWorld
 
 BALL_SOURCES = ("truth", "vision")
+
+
+class DesiredState(NamedTuple):
+    """The driver's desired posture at one tick, as the planner node sees it in WamState."""
+
+    stamp_ns: int  #: the tick [ns]
+    q_desired: np.ndarray  #: [rad]
 #: Truth source: the ball counts as seen where the cameras see it (the parked ball does not).
 SEEN_REGION_Y = (-3.5, 2.5)
 
@@ -95,12 +104,9 @@ class InProcessStack:
         self.schedule = ServeSchedule(int(self.sim.serve_period_s * 1e9), int(self.sim.first_serve_s * 1e9),
                                       self.sim.balls, load_serve_file(self.sim.serves_file)
                                       if self.sim.serves_file else None)
-        self.latency_ns = int(self.sim.decision_latency_ms * 1e6)
         driver_config = build(doc, "wam_driver", DriverConfig.from_toml)
         node_config, planner_config = build(doc, "planner", split_config)
-        if planner_config.latency_ns <= self.latency_ns:
-            raise ValueError(f"planner.latency_ns {planner_config.latency_ns} must exceed sim_bridge's decision "
-                             f"latency {self.latency_ns} ns")
+        check_latencies(planner_config.latency_ns, self.sim.decision_latency_ns)
         arm = load_arm_model(node_config.model_path)
         self.driver = DriverCore(driver_config, arm)
         self.planner = PlannerCore(planner_config, arm, np.random.default_rng(node_config.seed))
@@ -112,9 +118,9 @@ class InProcessStack:
             self.vision = VisionCore(cals, VisionConfig(max_residual_px=vision_config.max_residual_px))
             self.renderer = CameraRenderer(self.world.model, self.world.config.cameras)
         self._noise = np.random.default_rng([self.sim.seed, 2009])
-        self._pending: deque[Any] = deque()  # frame snapshots waiting for t_f + L
-        self._commands: deque[np.ndarray | None] = deque()  # driver torques not yet applied
-        self._desired: deque[tuple[int, np.ndarray]] = deque(maxlen=2000)  # (t_k, driver's q_desired)
+        self._frames: FrameBarrier[Any] = FrameBarrier(self.sim.decision_latency_ns)  # frame snapshots
+        self._commands: dict[int, np.ndarray | None] = {}  # tick -> the driver's torque, until it is applied
+        self._desired: deque[DesiredState] = deque(maxlen=2000)  # the driver's q_desired per tick
         self.records: dict[int, BallRecord] = {}
         self.stats = RunStats()
         self.noise_std_m = noise_std_m
@@ -134,8 +140,8 @@ class InProcessStack:
                                                          "w_WB": b.w_WB.tolist()},
                                                list(aim.bounce_target_W) if aim else None)
         trajectories: list[JointTrajectory] = []
-        while self._pending and self._pending[0].stamp_ns + self.latency_ns <= t_k:
-            trajectories += self._observe(self._pending.popleft())
+        for snapshot in self._frames.take_due(t_k):
+            trajectories += self._observe(snapshot)
         for traj in trajectories:
             self.driver.on_trajectory(traj, t_k)
         arm = w.arm_state()
@@ -146,13 +152,14 @@ class InProcessStack:
         command = self.driver.tick(t_k)
         self.stats.driver_us.append(1e6 * (time.perf_counter() - started))
         if command.q_desired is not None:
-            self._desired.append((t_k, np.asarray(command.q_desired)))
-        # the command of tick k acts from tick k + torque_delay_ticks, as sim_bridge applies it in lockstep
-        self._commands.append(command.tau)
-        delayed = self._commands.popleft() if len(self._commands) > self.sim.torque_delay_ticks else None
-        result = w.step(delayed)
+            self._desired.append(DesiredState(t_k, np.asarray(command.q_desired)))
+        k = self.stats.ticks
+        self._commands[k] = command.tau
+        answered = answered_tick(k, self.sim.torque_delay_ticks)
+        result = w.step(None if answered is None else self._commands.pop(answered))
         self.stats.ticks += 1
-        self._pending.extend(result.snapshots)
+        for snapshot in result.snapshots:
+            self._frames.captured(snapshot, snapshot.stamp_ns)
         ball = w.ball_truth()
         if ball.in_play and ball.ball_id in self.records:
             self.records[ball.ball_id].truth.append((ball.stamp_ns, ball.p_WB.tolist()))
@@ -181,9 +188,9 @@ class InProcessStack:
         if ball.in_play and ball.ball_id in self.records:
             self.records[ball.ball_id].observations.append((t_f, None if p is None else np.asarray(p).tolist()))
         # the driver's desired posture at the last tick at or before t_f, as the planner node picks it
-        state = next(((t, q) for t, q in reversed(self._desired) if t <= t_f), None)
+        state = state_at_or_before(self._desired, t_f)
         if state is not None:
-            self.planner.on_arm_state(state[0], state[1], np.zeros(7))
+            self.planner.on_arm_state(state.stamp_ns, state.q_desired, np.zeros(7))
         started = time.perf_counter()
         outputs = self.planner.on_observation(t_f, p)
         self.stats.planner_ms.append(1e3 * (time.perf_counter() - started))

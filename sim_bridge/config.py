@@ -1,0 +1,79 @@
+"""The sim_bridge process's [sim_bridge] table: run mode, launcher, cameras, serves, lockstep waits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from interfaces.graph import LOCKSTEP_PARTICIPANTS, RUN_MODES
+from runtime.config import load_config
+
+if TYPE_CHECKING:
+    from sim_bridge.world import WorldConfig
+
+
+
+@dataclass(frozen=True)
+class SimBridgeConfig:
+    mode: str = "realtime"  #: realtime or lockstep
+    seed: int = 0  #: launcher seed
+    render: bool = True  #: render and publish the vision cameras
+    camera_width: int = 640  #: [px]
+    camera_height: int = 480  #: [px]
+    magnus: bool = False  #: spin lift on the ball
+    serve_period_s: float = 0.0  #: > 0: serve a launcher ball every this many seconds of sim time
+    first_serve_s: float = 0.5  #: sim time of the first automatic serve [s]
+    balls: int = 0  #: automatic serves stop after this many (0: no limit)
+    serves_file: str = ""  #: automatic serves replay this file (docs/serves.md) instead of launcher draws
+    #: launcher draws: "playable" (the ball passes the virtual plane, sim_bridge/launcher.py) or "whole_court"
+    serve_protocol: str = "playable"
+    duration_s: float = 0.0  #: stop after this much sim time (0: run until stopped)
+    #: Lockstep: whose answers each tick waits for. Realtime: whose answers the first automatic serve waits
+    #: for (the driver's torques, the planner's statuses), so that no ball is served to a stack still starting.
+    wait_for: tuple[str, ...] = ("wam_driver",)
+    decision_latency_ms: float = 20.0  #: lockstep: frames act from t_f + this; the planner's latency >= it
+    answer_timeout_s: float = 10.0  #: lockstep: wall time to wait for an answer before giving up
+    startup_timeout_s: float = 120.0  #: lockstep: wall time for the participants to join the bus
+    #: Lockstep: tick k applies the driver's answer to tick k - this (the command transport delay that
+    #: realtime has by nature). With 1 the driver computes tick k while the world steps it, instead of the
+    #: world waiting for every answer: the run is faster and matches realtime's timing.
+    torque_delay_ticks: int = 1
+
+    def __post_init__(self) -> None:
+        if self.mode not in RUN_MODES:
+            raise ValueError(f"sim_bridge.mode: {self.mode!r} is not one of {RUN_MODES}")
+        bad = [p for p in self.wait_for if p not in LOCKSTEP_PARTICIPANTS]
+        if bad:
+            raise ValueError(f"sim_bridge.wait_for: {bad} are not lockstep participants {LOCKSTEP_PARTICIPANTS}")
+        for name in ("serve_period_s", "duration_s", "decision_latency_ms", "first_serve_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"sim_bridge.{name} must not be negative")
+        if not 0 <= self.torque_delay_ticks <= 10:
+            raise ValueError("sim_bridge.torque_delay_ticks must be between 0 and 10")
+        if self.answer_timeout_s <= 0 or self.balls < 0:
+            raise ValueError("sim_bridge.answer_timeout_s must be positive and balls not negative")
+        if self.serves_file and not Path(self.serves_file).is_file():
+            raise ValueError(f"sim_bridge.serves_file: {self.serves_file} does not exist")
+        from sim_bridge.launcher import PROTOCOLS
+
+        if self.serve_protocol not in PROTOCOLS:
+            raise ValueError(f"sim_bridge.serve_protocol: {self.serve_protocol!r} is not one of {PROTOCOLS}")
+
+    @property
+    def decision_latency_ns(self) -> int:
+        """Lockstep: a frame set captured at t_f acts on the arm from t_f + this [ns]."""
+        return int(self.decision_latency_ms * 1e6)
+
+    def world_config(self) -> WorldConfig:
+        """The world this deployment simulates (the node and the in-process harness build the same one)."""
+        from sim_bridge.launcher import LauncherConfig
+        from sim_bridge.world import CameraConfig, WorldConfig
+
+        return WorldConfig(render=self.render, defer_rendering=True, magnus=self.magnus,
+                           cameras=CameraConfig(width=self.camera_width, height=self.camera_height),
+                           launcher=LauncherConfig(protocol=self.serve_protocol))
+
+    @classmethod
+    def from_toml(cls, table: dict[str, Any]) -> SimBridgeConfig:
+        return load_config(cls, table, "sim_bridge")
