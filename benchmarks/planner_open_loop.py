@@ -76,7 +76,7 @@ def run(balls: int, seed: int, noise: float, config: PlannerConfig, verbose: boo
             for oc in world.step(np.zeros(7)).outcomes:
                 outcomes[oc.outcome] += 1
                 if verbose:
-                    land = oc.landing_point_W
+                    land = oc.p_WL
                     where = "-" if land is None else f"({land[0]:+.2f}, {land[1]:+.2f})"
                     bounce = aim.bounce_target_W if aim else (np.nan, np.nan)
                     print(f"ball {oc.ball_id:3d} served to ({bounce[0]:+.2f}, {bounce[1]:+.2f}): "

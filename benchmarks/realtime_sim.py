@@ -22,7 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from interfaces import keys  # noqa: E402
-from runtime.bus import BusConfig, open_session  # noqa: E402
+from runtime.bus import open_session  # noqa: E402
+from runtime.bus_config import BusConfig  # noqa: E402
 
 
 def free_port() -> int:

@@ -111,7 +111,7 @@ class Visibility:
 def evaluate(core: VisionCore, vis: Visibility, frames, p_render: np.ndarray, p_stamp: np.ndarray | None,
              st: Stats) -> None:
     """One frame set: run the core, score it against the truth."""
-    frame_set = {f.camera: (f.stamp_ns, f.image) for f in frames}
+    frame_set = {f.camera: (f.stamp_ns, f.image()) for f in frames}
     t0, c0 = time.perf_counter(), time.process_time()
     obs = core.process(frame_set)
     st.wall_s.append(time.perf_counter() - t0)

@@ -92,7 +92,7 @@ VISION = Participant(
 PLANNER = Participant(
     "planner", "services.planner", "the paper's model: estimator, stages, hitting point, goal, IK, quintics",
     publishes=_links(keys.PLANNER_TRAJECTORY, keys.PLANNER_STATUS),
-    subscribes=_links(keys.VISION_BALL, keys.WAM_STATE, Link(keys.CLOCK, profiles=("sim",), run_modes=("realtime",))),
+    subscribes=_links(keys.VISION_BALL, keys.WAM_STATE, Link(keys.CLOCK, run_modes=("realtime",))),
     lockstep_participant=True)
 
 #: The services in start order (`tt up` starts them in this order, after the router).
@@ -105,6 +105,12 @@ OPERATOR = Participant(
     subscribes=_links(*(Link(k, profiles=("sim",)) for k in (keys.SIM_OUTCOME, keys.SIM_BALL_TRUTH, keys.SIM_WAM_STATE,
                                                               keys.SIM_WAM_TORQUE, keys.SIM_CAMERA_FRAME)),
                       keys.VISION_BALL, keys.PLANNER_STATUS, keys.WAM_STATE))
+#: Subscriptions that nobody publishes in a profile, and what that means (tests/unit/test_graph_nodes.py holds
+#: every other subscription to a publisher).
+KNOWN_GAPS: dict[tuple[str, str], str] = {
+    ("lab", keys.CLOCK): "no process publishes a clock in the lab yet: the planner then skips no observation as "
+                         "stale and starts plans from their frames' stamps alone (planner.realtime_lead_ns is off)",
+}
 #: The bus's router: started before the services; it carries no messages of its own.
 ROUTER = "router"
 LOCKSTEP_PARTICIPANTS: tuple[str, ...] = tuple(s.name for s in SERVICES if s.lockstep_participant)

@@ -10,7 +10,7 @@ from typing import Any
 
 from interfaces import graph
 from interfaces.graph import RUN_MODES
-from runtime.bus import BusConfig
+from runtime.bus_config import BusConfig
 from runtime.config import load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"

@@ -25,7 +25,8 @@ import zenoh
 from interfaces.codec import DecodeError, Message, encode
 from interfaces.keys import admin_counters_key, alive_key, decode
 from interfaces.messages import ServiceCounters
-from runtime.bus import BusConfig, open_session
+from runtime.bus import open_session
+from runtime.bus_config import BusConfig
 
 
 class _KeyValueFormatter(logging.Formatter):
@@ -75,14 +76,16 @@ class Publisher:
 class Service:
     """One process on the bus."""
 
-    def __init__(self, name: str, bus: BusConfig, log_level: int = logging.INFO) -> None:
+    def __init__(self, name: str, bus: BusConfig, log_level: int = logging.INFO,
+                 session: zenoh.Session | None = None) -> None:
+        """`session`: an open session to use instead of opening one from `bus` (a test's recording session)."""
         self.name = name
         self.log = make_logger(name, log_level)
         self.stopping = threading.Event()
         self._counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._declared: list[Any] = []
-        self.session = open_session(bus)
+        self.session = open_session(bus) if session is None else session
         self._declared.append(self.session.declare_queryable(admin_counters_key(name), self._on_counters_query))
         self._token: zenoh.LivelinessToken | None = None
 
@@ -218,7 +221,7 @@ def run_node(name: str, description: str, argv: list[str] | None,
     import faulthandler
     import signal
 
-    from runtime.bus import add_bus_arguments, bus_from_arguments
+    from runtime.bus_config import add_bus_arguments, bus_from_arguments
     from runtime.deployment import (
         DEFAULT_CONFIG,
         ConfigError,

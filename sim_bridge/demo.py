@@ -42,7 +42,7 @@ def run(balls: int, seed: int, video: Path | None, fps: int = 30) -> Counter:
         while world.time_ns < end_ns:
             for outcome in world.step(hold_posture_torque(world, q_hold)).outcomes:
                 counts[outcome.outcome] += 1
-                land = outcome.landing_point_W
+                land = outcome.p_WL
                 where = f"landing ({land[0]:+.2f}, {land[1]:+.2f}) m" if land else "no landing point"
                 print(f"ball {outcome.ball_id:3d} ({n + 1}/{balls}) aimed at ({bounce[0]:+.2f}, {bounce[1]:+.2f}) m: "
                       f"{outcome.outcome:10s} {where}", flush=True)

@@ -24,6 +24,7 @@ per publisher only, so every wait names the sequence number it waits for.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import queue
 import threading
@@ -36,14 +37,9 @@ import numpy as np
 
 from interfaces import keys
 from interfaces.messages import (
-    ArmState,
-    BallTruth,
-    CameraCalibration,
-    CameraFrame,
     Clock,
     JointTorque,
     LockstepTick,
-    Outcome,
     PlannerStatus,
     ServeCommand,
 )
@@ -182,7 +178,6 @@ class SimBridge:
         self._answered_ns = 0  # realtime: sim time at which that answer was first applied
         # every wait_for participant has answered, so serves may begin (lockstep: the barrier sees to it)
         self._stack_answering = config.mode == "lockstep"
-        self.ticks = 0
 
     # ---- the loop --------------------------------------------------------------------------------------
     def run(self) -> None:
@@ -206,21 +201,21 @@ class SimBridge:
             self._pub_clock.put(Clock(stamp_ns=t_k))
             if lockstep and "planner" in cfg.wait_for:
                 self._wait_for_planner(t_k)
-            arm = self.world.arm_state()
+            k = self.world.ticks
+            arm = self.world.arm_state()  # the ArmState of tick k
             if self._pub_tick is not None:
-                self._pub_tick.put(LockstepTick(stamp_ns=t_k, seq=self.ticks,
+                self._pub_tick.put(LockstepTick(stamp_ns=t_k, seq=k,
                                                 trajectory_seq=self.barrier.required_trajectory_seq))
-            self._pub_state.put(ArmState(stamp_ns=t_k, seq=self.ticks, q=arm.q, qd=arm.qd, tau_applied=arm.tau))
-            answered = self.ticks - cfg.torque_delay_ticks
+            self._pub_state.put(arm)
+            answered = k - cfg.torque_delay_ticks
             if lockstep and "wam_driver" in cfg.wait_for:
-                tick = answered_tick(self.ticks, cfg.torque_delay_ticks)
+                tick = answered_tick(k, cfg.torque_delay_ticks)
                 tau = None if tick is None else self._wait_for_torque(tick)  # brakes until the first answer
             else:
                 if not lockstep:
                     self._sleep_until(t_k + self.world.config.control_period_ns - STEP_LEAD_NS)
                 tau = self._realtime_torque(answered, t_k)
             result = self.world.step(tau)
-            self.ticks += 1
             self._publish_step(result)
             if not lockstep:
                 self._keep_pace(self.world.time_ns)
@@ -228,7 +223,7 @@ class SimBridge:
             self._snapshots.put(None)
             self._render_thread.join(5.0)
         self._next_draw.close()
-        self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.ticks)
+        self.service.info("finished", sim_time_s=f"{self.world.time_ns / 1e9:.3f}", ticks=self.world.ticks)
 
     def _sleep_until(self, t_ns: int) -> None:
         """Realtime: wait for the wall time at which sim time t_ns is due."""
@@ -308,10 +303,7 @@ class SimBridge:
                         snapshot = newer
                         self.service.count("realtime_frames_dropped")
                 for frame in renderer.render(snapshot):
-                    h, w, _ = frame.image.shape
-                    self._pub_frame[frame.camera].put(CameraFrame(
-                        stamp_ns=frame.stamp_ns, camera=frame.camera, seq=frame.seq, width=w, height=h,
-                        encoding="rgb8", data=frame.image.tobytes()))
+                    self._pub_frame[frame.camera].put(frame)
         except Exception as exc:  # a dead render thread must be loud, not a silent stop of the frames
             self.service.log.exception("render thread failed", extra={"fields": {"error": repr(exc)}})
             self.service.count("render_errors")
@@ -323,19 +315,13 @@ class SimBridge:
             self._snapshots.put(snapshot)
             self.barrier.captured(snapshot.seq, snapshot.stamp_ns)
         for o in result.outcomes:
-            self._pub_outcome.put(Outcome(stamp_ns=o.stamp_ns, ball_id=o.ball_id, outcome=o.outcome,
-                                          p_WL=o.landing_point_W, contact_time_ns=o.racket_contact_ns,
-                                          detail=o.detail))
+            self._pub_outcome.put(o)
             self.service.info("outcome", ball_id=o.ball_id, outcome=o.outcome)
-        b = self.world.ball_truth()
-        self._pub_truth.put(BallTruth(stamp_ns=b.stamp_ns, ball_id=b.ball_id, p_WB=b.p_WB, v_WB=b.v_WB,
-                                      w_WB=b.w_WB, in_play=b.in_play))
+        self._pub_truth.put(self.world.ball_truth())
 
     def _publish_calibrations(self, t_k: int) -> None:
         for cam, pub in self._pub_calib.items():
-            c = self.world.calibration(cam)
-            pub.put(CameraCalibration(stamp_ns=t_k, camera=cam, width=c.width, height=c.height, K=c.K,
-                                      dist=c.dist, R_CW=c.R_CW, t_CW=c.t_CW))
+            pub.put(dataclasses.replace(self.world.calibration(cam), stamp_ns=t_k))
 
     # ---- lockstep waits --------------------------------------------------------------------------------
     def _wait(self, ready: Any, what: str, counter: str) -> None:

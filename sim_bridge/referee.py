@@ -24,24 +24,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from interfaces.messages import Outcome
+
 #: Geom names as the referee knows them (scene.xml names).
 TABLE, NET, FLOOR, RACKET = "table_top", "net", "floor", "racket_face"
 
 #: Two touches of the same geom closer than this in time are one contact that chattered [ns]
 #: (a soft contact can lose and regain touch for a physics step in the middle of a bounce).
 CONTACT_MERGE_NS = 5_000_000
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """How one ball ended."""
-
-    ball_id: int
-    outcome: str  #: one of interfaces.messages.OUTCOMES
-    stamp_ns: int  #: simulation time at which the referee decided
-    landing_point_W: tuple[float, float, float] | None  #: first bounce after the hit (or of the miss) [m], W
-    racket_contact_ns: int | None  #: time of the first racket contact [ns]
-    detail: str = ""
 
 
 @dataclass
@@ -143,4 +133,5 @@ class Referee:
 
     def _end(self, ep: _Episode, t: int, outcome: str, point, detail: str = "") -> Outcome:
         first_contact = ep.racket_contacts[0] if ep.racket_contacts else None
-        return Outcome(ep.ball_id, outcome, t, point, first_contact, detail)
+        return Outcome(stamp_ns=t, ball_id=ep.ball_id, outcome=outcome, p_WL=point, contact_time_ns=first_contact,
+                       detail=detail)

@@ -14,9 +14,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from interfaces.messages import CONTROL_PERIOD_NS
+from interfaces.messages import CONTROL_PERIOD_NS, ArmState, BallTruth, CameraCalibration, CameraFrame, Outcome
 from sim_bridge.launcher import Aim, BallState, Launcher, LauncherConfig, set_ball_aerodynamics
-from sim_bridge.referee import Outcome, Referee
+from sim_bridge.referee import Referee
 
 DEFAULT_SCENE = Path(__file__).resolve().parent / "models" / "barrett_wam" / "scene.xml"
 ARM_JOINTS = tuple(f"wam_j{i}" for i in range(1, 8))
@@ -56,45 +56,6 @@ class WorldConfig:
 
 
 @dataclass(frozen=True)
-class ArmState:
-    stamp_ns: int
-    q: np.ndarray  #: joint positions [rad]
-    qd: np.ndarray  #: joint velocities [rad/s]
-    tau: np.ndarray  #: torques applied during the last control period [N m]
-
-
-@dataclass(frozen=True)
-class BallTruth:
-    stamp_ns: int
-    ball_id: int
-    p_WB: np.ndarray  #: centre position [m], W
-    v_WB: np.ndarray  #: linear velocity [m/s], W
-    w_WB: np.ndarray  #: angular velocity [rad/s], W
-    in_play: bool  #: served and not yet decided by the referee
-
-
-@dataclass(frozen=True)
-class Frame:
-    camera: str
-    stamp_ns: int  #: simulation time of the rendered state (capture time)
-    seq: int  #: frame number, the same for all cameras of one frame set
-    image: np.ndarray  #: (height, width, 3) uint8 RGB
-
-
-@dataclass(frozen=True)
-class CameraCalibration:
-    """Pinhole model of one camera in OpenCV conventions: x_px ~ K (R_CW p_W + t_CW), zero distortion."""
-
-    camera: str
-    width: int
-    height: int
-    K: np.ndarray  #: (3, 3) intrinsics [px]
-    dist: np.ndarray  #: (5,) distortion (k1, k2, p1, p2, k3), zero for the simulated cameras
-    R_CW: np.ndarray  #: (3, 3) rotation world -> camera (x right, y down, z forward)
-    t_CW: np.ndarray  #: (3,) translation [m]: world origin in the camera frame
-
-
-@dataclass(frozen=True)
 class FrameSnapshot:
     """What a frame set shows: the generalised positions at its capture time, to render later."""
 
@@ -107,7 +68,7 @@ class FrameSnapshot:
 @dataclass(frozen=True)
 class StepResult:
     outcomes: list[Outcome]
-    frames: list[Frame]  #: rendered frame sets (WorldConfig.render without defer_rendering)
+    frames: list[CameraFrame]  #: rendered frame sets (WorldConfig.render without defer_rendering)
     snapshots: list[FrameSnapshot] = field(default_factory=list)  #: frame sets to render (defer_rendering)
 
 
@@ -120,14 +81,17 @@ class CameraRenderer:
         self.data = mujoco.MjData(model)
         self._renderer = mujoco.Renderer(model, cameras.height, cameras.width)
 
-    def render(self, snapshot: FrameSnapshot) -> list[Frame]:
+    def render(self, snapshot: FrameSnapshot) -> list[CameraFrame]:
+        """One rgb8 CameraFrame per camera, as the bus carries it (`frame.image()` is a view of its pixels)."""
         self.data.qpos[:] = snapshot.qpos
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         frames = []
         for name in self.cameras.names:
             self._renderer.update_scene(self.data, camera=name)
-            frames.append(Frame(name, snapshot.stamp_ns, snapshot.seq, self._renderer.render()))
+            image = self._renderer.render()
+            frames.append(CameraFrame(stamp_ns=snapshot.stamp_ns, camera=name, seq=snapshot.seq, width=image.shape[1],
+                                      height=image.shape[0], encoding="rgb8", data=image.tobytes()))
         return frames
 
     def close(self) -> None:
@@ -191,17 +155,23 @@ class SimWorld:
         self._park_ball()
         mujoco.mj_forward(self.model, self.data)
 
+    @property
+    def ticks(self) -> int:
+        """Control periods stepped since the reset: the seq of the next ArmState."""
+        return self._steps // self._substeps
+
     def arm_state(self) -> ArmState:
+        """The arm's state now, as sim_bridge publishes it for control tick `ticks`."""
         d = self.data
-        return ArmState(self.time_ns, d.qpos[self._arm_qpos].copy(), d.qvel[self._arm_dof].copy(),
-                        self._tau_applied.copy())
+        return ArmState(stamp_ns=self.time_ns, seq=self.ticks, q=d.qpos[self._arm_qpos].copy(),
+                        qd=d.qvel[self._arm_dof].copy(), tau_applied=self._tau_applied.copy())
 
     def ball_truth(self) -> BallTruth:
         d = self.data
         p = d.qpos[self._ball_qpos:self._ball_qpos + 3].copy()
         v = d.qvel[self._ball_dof:self._ball_dof + 3].copy()
         w = d.qvel[self._ball_dof + 3:self._ball_dof + 6].copy()
-        return BallTruth(self.time_ns, self._ball_id, p, v, w, self._in_play)
+        return BallTruth(stamp_ns=self.time_ns, ball_id=self._ball_id, p_WB=p, v_WB=v, w_WB=w, in_play=self._in_play)
 
     # ---- serving -------------------------------------------------------------------------------------
     def serve(self, state: BallState | None = None, ball_id: int | None = None,
@@ -250,7 +220,7 @@ class SimWorld:
             self._tau_applied = np.clip(tau, -self.tau_max, self.tau_max)
         self.data.ctrl[:] = self._tau_applied
         outcomes, self._pending_outcomes = self._pending_outcomes, []
-        frames: list[Frame] = []
+        frames: list[CameraFrame] = []
         snapshots: list[FrameSnapshot] = []
         for _ in range(self._substeps):
             if braked:
@@ -320,7 +290,8 @@ class SimWorld:
         return r.render()
 
     def calibration(self, camera: str) -> CameraCalibration:
-        """Intrinsics and extrinsics of `camera` at the configured resolution, OpenCV conventions."""
+        """Intrinsics and extrinsics of `camera` at the configured resolution, OpenCV conventions, zero
+        distortion; stamped with the current sim time."""
         m, d = self.model, self.data
         cam = m.camera(camera)
         w, h = self.config.cameras.width, self.config.cameras.height
@@ -330,7 +301,8 @@ class SimWorld:
         R_WC = d.cam_xmat[cam.id].reshape(3, 3)  # MuJoCo camera axes: x right, y up, z backward
         R_CW = np.diag([1.0, -1.0, -1.0]) @ R_WC.T
         t_CW = -R_CW @ d.cam_xpos[cam.id]
-        return CameraCalibration(camera, w, h, K, np.zeros(5), R_CW, t_CW)
+        return CameraCalibration(stamp_ns=self.time_ns, camera=camera, width=w, height=h, K=K, dist=np.zeros(5),
+                                 R_CW=R_CW, t_CW=t_CW)
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from interfaces import graph, keys
-from runtime.bus import BusConfig, open_session
+from runtime.bus import open_session
+from runtime.bus_config import BusConfig
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
 from runtime.service import query_counters
 from sim_bridge.config import SimBridgeConfig

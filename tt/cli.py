@@ -12,7 +12,7 @@ COMMANDS = {
     "bench": ("tt.bench", "serve N balls to the stack and measure it (report.md, results.json, plots)"),
     "router": ("tt.router", "run the bus's Zenoh router (with credentials and access control if set)"),
     "topics": ("tt.topics", "list every key, its message, publisher, subscribers, rate (--json, --fields)"),
-    "calibrate": ("services.vision.calibrate_cli", "calibrate a real camera from checkerboard images "
+    "calibrate": ("tt.calibrate", "calibrate a real camera from checkerboard images "
                                                    "(OpenCV YAML); --export-sim writes the simulated ones"),
     "demo": ("sim_bridge.demo", "world only: serve balls at the arm holding its posture, write a video"),
 }

@@ -122,6 +122,7 @@ class InProcessStack:
         self._commands: dict[int, np.ndarray | None] = {}  # tick -> the driver's torque, until it is applied
         self._desired: deque[DesiredState] = deque(maxlen=2000)  # the driver's q_desired per tick
         self.records: dict[int, BallRecord] = {}
+        self._ball = self.world.ball_truth()  # the ball at the current tick's start
         self.stats = RunStats()
         self.noise_std_m = noise_std_m
         self._record_stroke = record_stroke
@@ -135,7 +136,7 @@ class InProcessStack:
         serve = self.schedule.due(t_k)
         if serve is not None:
             ball_id, aim = w.serve(serve.state)
-            b = w.ball_truth()
+            b = self._ball = w.ball_truth()
             self.records[ball_id] = BallRecord(ball_id, {"p_WB": b.p_WB.tolist(), "v_WB": b.v_WB.tolist(),
                                                          "w_WB": b.w_WB.tolist()},
                                                list(aim.bounce_target_W) if aim else None)
@@ -153,22 +154,22 @@ class InProcessStack:
         self.stats.driver_us.append(1e6 * (time.perf_counter() - started))
         if command.q_desired is not None:
             self._desired.append(DesiredState(t_k, np.asarray(command.q_desired)))
-        k = self.stats.ticks
+        k = w.ticks
         self._commands[k] = command.tau
         answered = answered_tick(k, self.sim.torque_delay_ticks)
         result = w.step(None if answered is None else self._commands.pop(answered))
         self.stats.ticks += 1
         for snapshot in result.snapshots:
             self._frames.captured(snapshot, snapshot.stamp_ns)
-        ball = w.ball_truth()
+        ball = self._ball = w.ball_truth()  # the ball at the next tick's start
         if ball.in_play and ball.ball_id in self.records:
             self.records[ball.ball_id].truth.append((ball.stamp_ns, ball.p_WB.tolist()))
         for o in result.outcomes:
             rec = self.records.get(o.ball_id)
             if rec is not None:
                 rec.outcome, rec.detail = o.outcome, o.detail
-                rec.landing_W = list(o.landing_point_W) if o.landing_point_W else None
-                rec.racket_contact_ns = o.racket_contact_ns
+                rec.landing_W = None if o.p_WL is None else o.p_WL.tolist()
+                rec.racket_contact_ns = o.contact_time_ns
         return result.outcomes
 
     def _observe(self, snapshot: Any) -> list[JointTrajectory]:
@@ -177,14 +178,14 @@ class InProcessStack:
         if self.vision is not None:
             frames = self.renderer.render(snapshot)
             started = time.perf_counter()
-            obs = self.vision.process({f.camera: (f.stamp_ns, f.image) for f in frames})
+            obs = self.vision.process({f.camera: (f.stamp_ns, f.image()) for f in frames})
             self.stats.vision_ms.append(1e3 * (time.perf_counter() - started))
             p = None if obs is None else obs.p_WB
         else:
             p_true = snapshot.p_WB
             seen = SEEN_REGION_Y[0] < p_true[1] < SEEN_REGION_Y[1]
             p = p_true + self._noise.normal(0.0, self.noise_std_m, 3) if seen else None
-        ball = self.world.ball_truth()
+        ball = self._ball
         if ball.in_play and ball.ball_id in self.records:
             self.records[ball.ball_id].observations.append((t_f, None if p is None else np.asarray(p).tolist()))
         # the driver's desired posture at the last tick at or before t_f, as the planner node picks it
@@ -203,7 +204,7 @@ class InProcessStack:
         return trajectories
 
     def _note_status(self, status: StatusReport) -> None:
-        ball = self.world.ball_truth()
+        ball = self._ball
         rec = self.records.get(ball.ball_id)
         if rec is None or not ball.in_play:
             return

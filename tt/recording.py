@@ -296,7 +296,7 @@ def render_video(recording: Recording, video_path: Path, world: WorldConfig, con
                 before_ball = not have_ball or t_ns < recording.t_ball_ns[0]
                 p_WB = np.array(P_BALL_PARKED_W) if before_ball else recording.p_WB_m[ball_i[k]]
                 qpos[ball_qpos:ball_qpos + 3] = p_WB
-                rgb = renderer.render(FrameSnapshot(k, t_ns, qpos, p_WB))[0].image
+                rgb = renderer.render(FrameSnapshot(k, t_ns, qpos, p_WB))[0].image().copy()
                 if config.overlay:
                     in_play = not before_ball and bool(recording.in_play[ball_i[k]])
                     d = renderer.data  # the camera's pose as the renderer just computed it

@@ -12,7 +12,8 @@ import threading
 from pathlib import Path
 
 from interfaces.keys import alive_key
-from runtime.bus import RouterConfig, open_router, router_config
+from runtime.bus import open_router
+from runtime.bus_config import RouterConfig, router_config
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, load_deployment
 from runtime.service import make_logger
 

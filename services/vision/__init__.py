@@ -9,7 +9,6 @@ Pure core (no Zenoh, no threads, no clock reads; time is an argument), what the 
 - ``triangulation``: two-view cv2.triangulatePoints, n-view DLT, reprojection gate;
 - ``calibration``: OpenCV FileStorage YAML files, checkerboard calibration (intrinsics, extrinsics);
 - ``sources``: OpenCV VideoCapture camera sources (device, file, URL), for the lab;
-- ``calibrate_cli``: ``tt calibrate``.
 
 See README.md in this folder.
 """

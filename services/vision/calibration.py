@@ -50,19 +50,9 @@ class CalibrationError(ValueError):
 
 
 # ---- files ---------------------------------------------------------------------------------------------
-def to_message(cal: Any, stamp_ns: int = 0) -> CameraCalibration:
-    """interfaces.messages.CameraCalibration from anything with camera, width, height, K, dist, R_CW, t_CW
-    (for instance sim_bridge's CameraCalibration)."""
-    if isinstance(cal, CameraCalibration):
-        return cal
-    return CameraCalibration(stamp_ns=stamp_ns, camera=cal.camera, width=int(cal.width), height=int(cal.height),
-                             K=np.asarray(cal.K, float), dist=np.asarray(cal.dist, float).reshape(5),
-                             R_CW=np.asarray(cal.R_CW, float), t_CW=np.asarray(cal.t_CW, float).reshape(3))
-
-
-def write_calibration(path: str | Path, cal: Any, rms_px: float | None = None) -> Path:
+def write_calibration(path: str | Path, cal: CameraCalibration, rms_px: float | None = None) -> Path:
     """Write one camera's calibration as OpenCV FileStorage YAML (see the module docstring)."""
-    msg = to_message(cal)
+    msg = cal
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from interfaces.codec import DecodeError, decode_as
-from interfaces.messages import BallObservation, CameraFrame
+from interfaces.messages import BallObservation, CameraCalibration, CameraFrame
 from services.vision.detector import BallDetector, Detection, DetectorConfig
 from services.vision.triangulation import PinholeCamera, triangulate_gated
 
@@ -142,9 +142,10 @@ def configure_opencv(threads: int = 1) -> None:
 class VisionCore:
     """Detectors per camera, tracking windows, triangulation and counters."""
 
-    def __init__(self, calibrations: Mapping[str, Any] | Sequence[Any], config: VisionConfig | None = None) -> None:
-        """`calibrations`: camera -> calibration, or a sequence of them; anything with camera, width,
-        height, K, dist, R_CW, t_CW (interfaces.messages.CameraCalibration, CameraCalibrationFile, ...)."""
+    def __init__(self, calibrations: Mapping[str, CameraCalibration] | Sequence[CameraCalibration],
+                 config: VisionConfig | None = None) -> None:
+        """`calibrations`: camera -> calibration, or a sequence of them (from the bus, a calibration file or
+        SimWorld.calibration: all the one message type)."""
         self.config = c = config or VisionConfig()
         cals = calibrations.values() if isinstance(calibrations, Mapping) else calibrations
         self.cameras: dict[str, PinholeCamera] = {}

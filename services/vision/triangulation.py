@@ -13,10 +13,11 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import cv2
 import numpy as np
+
+from interfaces.messages import CameraCalibration
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 """OpenCV's default is 5 fixed iterations: 0.1 px off near the edge of a strongly distorted image."""
@@ -35,9 +36,8 @@ class PinholeCamera:
     t_CW: np.ndarray  #: (3,) origin of W in C [m]
 
     @classmethod
-    def from_calibration(cls, cal: Any) -> PinholeCamera:
-        """From anything with camera, width, height, K, dist, R_CW, t_CW: interfaces.messages'
-        CameraCalibration, sim_bridge's, or calibration.CameraCalibrationFile."""
+    def from_calibration(cls, cal: CameraCalibration) -> PinholeCamera:
+        """From a calibration message (the bus's, a calibration file's or the simulator's)."""
         return cls(str(cal.camera), int(cal.width), int(cal.height), np.asarray(cal.K, float).reshape(3, 3),
                    np.asarray(cal.dist, float).reshape(-1)[:5], np.asarray(cal.R_CW, float).reshape(3, 3),
                    np.asarray(cal.t_CW, float).reshape(3))

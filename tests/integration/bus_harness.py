@@ -13,7 +13,8 @@ from pathlib import Path
 
 import zenoh
 
-from runtime.bus import BusConfig, open_session
+from runtime.bus import open_session
+from runtime.bus_config import BusConfig
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -14,7 +14,8 @@ from interfaces import keys
 from interfaces.codec import encode
 from interfaces.messages import JointTrajectory
 from interfaces.trajectory import quintic_segment
-from runtime.bus import BusConfig, open_session
+from runtime.bus import open_session
+from runtime.bus_config import BusConfig
 
 
 def stroke(t0_ns: int, seq: int, q0: np.ndarray) -> JointTrajectory:

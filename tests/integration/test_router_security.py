@@ -9,7 +9,8 @@ import pytest
 import zenoh
 
 from interfaces import keys
-from runtime.bus import BusConfig, open_session
+from runtime.bus import open_session
+from runtime.bus_config import BusConfig
 
 from .bus_harness import Processes, free_port, wait_alive
 

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.vision import calibrate_cli, calibration
+from services.vision import calibration
 from services.vision.calibration import (
     Checkerboard,
     calibrate_camera,
@@ -18,6 +18,7 @@ from services.vision.calibration import (
     read_calibration,
 )
 from sim_bridge.world import DEFAULT_SCENE, CameraConfig, SimWorld, WorldConfig
+from tt import calibrate as calibrate_cli
 
 WIDTH, HEIGHT = 640, 480
 BOARD = Checkerboard(cols=9, rows=6, square_m=0.1)

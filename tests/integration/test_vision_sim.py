@@ -38,7 +38,7 @@ def serve_and_record(world: SimWorld, max_sets: int = 150):
     while len(out) < max_sets:
         res = world.step(world.data.qfrc_bias[:7].copy())
         if res.frames:
-            out.append(({f.camera: (f.stamp_ns, f.image) for f in res.frames}, world.data.geom_xpos[ball].copy()))
+            out.append(({f.camera: (f.stamp_ns, f.image()) for f in res.frames}, world.data.geom_xpos[ball].copy()))
             if np.allclose(world.ball_truth().p_WB, P_BALL_PARKED_W):
                 break
     return out

@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from runtime.bus import BusConfig
+from runtime.bus_config import BusConfig
 from runtime.service import Service
 from services.arm_model import load_arm_model
 from services.wam_driver.backends import Backend, JointReading, LifecycleError, create_backend

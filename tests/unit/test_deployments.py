@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from runtime.bus import BusConfig, RouterConfig
+from runtime.bus_config import BusConfig, RouterConfig
 from runtime.deployment import ConfigError, build, bus_config, load_deployment
 from services.planner.config import split_config
 from services.vision.config import VisionNodeConfig

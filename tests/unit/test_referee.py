@@ -30,8 +30,8 @@ def test_returned_with_landing_point_and_contact_time():
                              (900, 0.9, 6, 0.02, {TABLE})])
     assert out.outcome == "returned"
     assert out.ball_id == 7
-    assert out.landing_point_W == pytest.approx((0.3, 0.9, 0.02))
-    assert out.racket_contact_ns == 520 * MS
+    assert out.p_WL == pytest.approx((0.3, 0.9, 0.02))
+    assert out.contact_time_ns == 520 * MS
 
 
 def test_net_touch_that_still_lands_over_is_returned():
@@ -44,7 +44,7 @@ def test_net_touch_that_still_lands_over_is_returned():
 def test_missed_when_the_racket_never_touches():
     out = run(SERVE + [(700, -2.6, -5, -0.74, {FLOOR})])
     assert out.outcome == "missed"
-    assert out.racket_contact_ns is None
+    assert out.contact_time_ns is None
 
 
 def test_missed_on_a_second_bounce_on_the_robot_side():
@@ -61,7 +61,7 @@ def test_net_when_the_return_falls_back():
 def test_out_when_the_return_lands_beyond_the_table():
     out = run(SERVE + HIT + [(700, 0.2, 6, 0.3, set()), (1100, 2.0, 6, -0.74, {FLOOR})])
     assert out.outcome == "out"
-    assert out.landing_point_W[1] == pytest.approx(2.0)
+    assert out.p_WL[1] == pytest.approx(2.0)
 
 
 def test_out_when_the_return_never_reaches_the_net_but_the_floor():

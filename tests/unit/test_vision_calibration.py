@@ -14,7 +14,6 @@ from services.vision.calibration import (
     quat_to_matrix,
     read_calibration,
     read_calibrations,
-    to_message,
     write_calibration,
 )
 from sim_bridge.world import CameraConfig, SimWorld, WorldConfig
@@ -49,7 +48,7 @@ def test_export_of_the_simulated_cameras_reads_back_identical(tmp_path, sim_cals
     assert sorted(p.name for p in paths) == ["cam_left.yaml", "cam_right.yaml"]
     cals = read_calibrations(tmp_path)
     for sim in sim_cals:
-        assert cals[sim.camera] == to_message(sim)
+        assert cals[sim.camera] == sim
 
 
 def replace_in(path, old: str, new: str) -> None:

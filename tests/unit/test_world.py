@@ -29,7 +29,7 @@ def test_step_refuses_bad_torques_and_clamps_to_limits(world):
     with pytest.raises(ValueError, match="7 finite torques"):
         world.step(np.zeros(6))
     world.step(np.full(7, 1e3))
-    np.testing.assert_array_equal(world.arm_state().tau, world.tau_max)
+    np.testing.assert_array_equal(world.arm_state().tau_applied, world.tau_max)
     assert world.time_ns == world.config.control_period_ns
 
 
@@ -43,7 +43,7 @@ def test_frames_at_60_hz_of_simulated_time_with_capture_stamps(world):
     stamps = sorted({f.stamp_ns for f in frames})
     for k, stamp in enumerate(stamps):
         assert 0 <= stamp - k * 1_000_000_000 / 60 <= 500_000  # within one physics step after k/60 s
-    assert frames[0].image.shape == (240, 320, 3)
+    assert frames[0].image().shape == (240, 320, 3)
 
 
 def test_serve_from_a_state_is_judged(world):
