@@ -8,6 +8,7 @@ COPY interfaces interfaces
 COPY services services
 COPY sim_bridge sim_bridge
 COPY runtime runtime
+COPY tt tt
 COPY configs configs
 RUN pip install --no-cache-dir .
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1

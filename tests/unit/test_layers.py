@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from tests import import_graph
+from tests import import_graph as ig
 from tests.import_graph import ROOT, analyze, upward_reason, violations_in
 
 SCRIPT = Path(import_graph.__file__)
@@ -213,3 +214,45 @@ def test_the_script_agrees_with_the_test_on_this_tree(analysis):
     assert run.returncode == (0 if analysis.ok else 1), run.stdout + run.stderr
     for violation in analysis.violations:
         assert str(violation) in run.stdout
+
+
+def _import_cycles(imports: dict[str, list[ig.Import]], modules: set[str]) -> list[list[str]]:
+    """Cycles among project modules, counting every import that can run (function-level ones too, since a
+    lazy import that closes a circle is a circle all the same) and the parent packages an import runs."""
+    graph: dict[str, set[str]] = {m: set() for m in modules}
+    for importer, found in imports.items():
+        for imp in found:
+            if imp.type_checking:
+                continue
+            parts = imp.module.split(".")
+            for n in range(1, len(parts) + 1):  # importing a.b.c runs a/__init__ and a/b/__init__ first
+                target = ".".join(parts[:n])
+                if target in modules and target != importer and not importer.startswith(target + "."):
+                    graph[importer].add(target)
+    cycles, state = [], {}
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = "open"
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == "open":
+                cycles.append([*path[path.index(nxt):], nxt])
+            elif nxt not in state:
+                visit(nxt, [*path, nxt])
+        state[node] = "done"
+
+    for start in sorted(graph):
+        if start not in state:
+            visit(start, [start])
+    return cycles
+
+
+def test_no_import_cycles():
+    analysis = ig.analyze()
+    assert not _import_cycles(analysis.imports, set(analysis.modules))
+
+
+def test_the_cycle_check_finds_a_lazy_circle():
+    imports = {"p.config": [ig.Import("p.backends", 3, "from p.backends import names", function_level=True)],
+               "p.backends": [ig.Import("p.config", 1, "from p.config import Config")],
+               "p": []}
+    assert _import_cycles(imports, {"p", "p.config", "p.backends"}) == [["p.backends", "p.config", "p.backends"]]
