@@ -7,6 +7,11 @@ joint ranges, but (Pinocchio 4.1) it ignores the placement of the root body (`wa
 places sites relative to the joint instead of their body (wrong where a joint has a `pos`), and does not
 read the actuators' torque limits. All three are taken here from the same file, so nothing is written
 down twice; tests/unit/test_wam_model.py checks the result against MuJoCo.
+
+Beside the model, what its users check a quintic with: `feedforward_torque` and
+`quintic_feedforward_torque` (the torque the driver will feed forward, which the planner's and the
+driver's torque checks both bound), and `FramePositions` (a frame's position for many postures at
+once, for the planner's racket-table check).
 """
 
 from __future__ import annotations
@@ -18,13 +23,15 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from interfaces.trajectory import eval_quintic
+
 #: Default location of the arm description inside this repository.
 DEFAULT_WAM_MJCF = Path(__file__).resolve().parent.parent / "sim_bridge" / "models" / "barrett_wam" / "wam7.xml"
 
 ARM_JOINTS = tuple(f"wam_j{i}" for i in range(1, 8))
 
 #: Joint speed limit [rad/s]. Barrett publishes none; 10 rad/s is what the RL group's optimisers use
-#: (shared/reference/barrett_wam.md, 1.3).
+#: (docs/reference.md 1.3).
 QD_MAX = np.full(7, 10.0)
 
 
@@ -42,6 +49,10 @@ class ArmModel:
 
     def new_data(self) -> pin.Data:
         return self.model.createData()
+
+    def new_pool(self) -> pin.ModelPool:
+        """Model copy and scratch for batched algorithms (`feedforward_torque`); build it after any model edit."""
+        return pin.ModelPool(self.model, 1)
 
 
 def _root_placement(root: ET.Element) -> pin.SE3:
@@ -115,3 +126,73 @@ def load_arm_model(path: str | Path = DEFAULT_WAM_MJCF) -> ArmModel:
         racket_frame=model.getFrameId("racket", pin.FrameType.OP_FRAME),
         flange_frame=model.getFrameId("flange", pin.FrameType.OP_FRAME),
     )
+
+
+def feedforward_torque(arm: ArmModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                       pool: pin.ModelPool | None = None) -> np.ndarray:
+    """Joint torques [N m] (m, 7) for the joint states in the rows of q [rad], qd [rad/s], qdd [rad/s^2] (m, 7).
+
+    RNEA of the rigid bodies with the rotors' armature plus the joints' viscous damping, model.damping * qd,
+    which RNEA leaves out: the feed-forward the driver sends, so the planner's and the driver's torque
+    checks bound the same number. All rows in one call (pin.rneaInParallel on one thread: the same numbers
+    as pin.rnea row by row, without a Python loop, and no threads taken from the other processes).
+    pool: from arm.new_pool(), kept by the caller (building one costs more than a short check).
+    """
+    pool = arm.new_pool() if pool is None else pool
+    q, qd, qdd = (np.asarray(x, dtype=np.float64) for x in (q, qd, qdd))
+    tau = np.empty((q.shape[0], arm.model.nv))
+    if q.shape[0]:
+        pin.rneaInParallel(1, pool, q.T, qd.T, qdd.T, tau.T)  # column-major views: no copies
+    tau += arm.model.damping * qd
+    return tau
+
+
+def quintic_feedforward_torque(arm: ArmModel, coeffs: np.ndarray, t_s: np.ndarray,
+                               pool: pin.ModelPool | None = None) -> np.ndarray:
+    """Feed-forward torques [N m] (m, 7) of the quintic coeffs (6, 7) at its local times t_s (m,) [s].
+
+    `feedforward_torque` of the quintic's (q, qd, qdd) at those times: what the driver will send.
+    """
+    q, qd, qdd = eval_quintic(coeffs, np.asarray(t_s, dtype=np.float64)[:, None])
+    return feedforward_torque(arm, q, qd, qdd, pool)
+
+
+class FramePositions:
+    """Position in W [m] of one frame's origin for many postures at once (forward kinematics, vectorised).
+
+    Pinocchio's forwardKinematics takes one posture per call; for a check grid of hundreds of postures
+    the calls dominate the planner's check, so the chain from the frame to the root is evaluated here
+    for all postures together, from the model's own joint placements and axes (revolute joints only).
+    tests/unit/test_trajectory_limits_shared.py checks it against Pinocchio.
+    """
+
+    def __init__(self, model: pin.Model, frame: int) -> None:
+        f = model.frames[frame]
+        self.point = np.array(f.placement.translation)  #: the frame's origin in its parent joint's frame [m]
+        # per joint, tip first: (q index, placement rotation transposed, placement translation, axis, cross)
+        chain: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        joint = f.parentJoint
+        while joint > 0:
+            jm = model.joints[joint]
+            jd = jm.createData()
+            jm.calc(jd, pin.neutral(model))
+            S = np.asarray(jd.S).ravel()  # motion subspace (linear, angular)
+            if jm.nq != 1 or jm.nv != 1 or np.any(S[:3] != 0.0) or not np.isclose(np.linalg.norm(S[3:]), 1.0):
+                raise ValueError(f"joint {model.names[joint]}: only revolute joints supported, got {jm.shortname()}")
+            placement = model.jointPlacements[joint]
+            a = S[3:].copy()  # unit axis
+            cross_t = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]]).T  # p @ cross_t = a x p
+            chain.append((jm.idx_q, np.array(placement.rotation).T, np.array(placement.translation), a, cross_t))
+            joint = model.parents[joint]
+        self._chain = chain
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        """Positions (m, 3) [m] in W for joint positions q (m, nq) [rad]."""
+        q = np.asarray(q, dtype=np.float64)
+        cos, sin = np.cos(q)[:, :, None], np.sin(q)[:, :, None]
+        p = np.broadcast_to(self.point, (q.shape[0], 3))
+        for i, R_t, t, a, cross_t in self._chain:  # from the tip down: p <- placement * rotation(a, q_i) * p
+            c = cos[:, i]
+            rotated = p * c + (p @ cross_t) * sin[:, i] + (p @ a)[:, None] * (1.0 - c) * a  # Rodrigues
+            p = rotated @ R_t + t
+        return p

@@ -11,11 +11,14 @@ them with the same code. What is built here:
   posture at rest.
 
 Every plan is checked before it is returned (``check``): joint positions within the limits less a
-margin (exactly, from the extrema of each quintic: roots of its derivative), joint speeds within
-qd_max times a factor (exactly, from the roots of the acceleration), joint torques by RNEA
-(Pinocchio, armature included) plus the joints' viscous damping, within tau_max times a factor, and the
-racket centre above the table surface while over the table, both on a dense time grid. A failed check
-names the joint, the limit and the time.
+margin and joint speeds within qd_max times a factor, both exactly
+(``interfaces.trajectory.quintic_extrema``: the extrema of each quintic from the roots of its
+derivative, the function the driver checks with too), joint torques
+(``services.arm_model.feedforward_torque``: RNEA with armature plus the joints' viscous damping, the
+driver's feed-forward) within tau_max times a factor, and the racket centre above the table surface
+while over the table, both on a time grid of torque_dt_s. A failed check names the joint, the limit and
+the first time it is broken (exact for a position or a speed, whose value is then the joint's extreme
+beyond the limit; the first grid time for a torque or the table).
 
 Times: absolute start times are integer ns (the bus's convention); durations in seconds.
 """
@@ -26,12 +29,19 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import ArrayLike
 
 from interfaces.messages import JointTrajectory, TrajectorySegment
-from interfaces.trajectory import eval_quintic, quintic_segment
-from services.arm_model import ArmModel
+from interfaces.trajectory import (
+    Extrema,
+    eval_quintic,
+    first_times_beyond,
+    polynomial_derivative,
+    quintic_extrema,
+    quintic_segment,
+    sample_times_s,
+)
+from services.arm_model import ArmModel, FramePositions, feedforward_torque
 
 __all__ = [
     "JointState",
@@ -85,9 +95,9 @@ class LimitViolation:
 
     kind: str  # 'position', 'velocity', 'torque', 'table', 'input'
     joint: int  # 1..7, or 0 for the racket/table check and bad input
-    value: float  # the offending value [rad], [rad/s], [N m] or [m]
+    value: float  # the offending value [rad], [rad/s], [N m] or [m]; position/velocity: the extreme beyond
     limit: float  # the limit it breaks (same unit)
-    t_ns: int  # absolute time of the violation [ns]
+    t_ns: int  # absolute time [ns] the limit is first broken (exact; torque, table: the first grid time)
     segment: int  # index of the segment in the plan
 
     def describe(self, t_ref_ns: int | None = None) -> str:
@@ -111,8 +121,8 @@ class Plan:
     ok: bool
     violation: LimitViolation | None
     reason: str | None
-    peak_velocity_ratio: float  # max over joints and time of |qd| / qd_max
-    peak_torque_ratio: float  # max over joints and samples of |tau| / tau_max
+    peak_velocity_ratio: float  # max over joints and time of |qd| / qd_max (exact)
+    peak_torque_ratio: float  # max over joints and grid times of |tau| / tau_max
 
     @property
     def start_ns(self) -> int:
@@ -155,7 +165,8 @@ class TrajectoryPlanner:
             raise ValueError("posture_speed and min_move_s must be > 0")
         self.posture_speed = posture_speed  # [rad/s] nominal peak joint speed of posture moves
         self.min_move_s = min_move_s  # [s] shortest posture move
-        self._data = arm.new_data()
+        self._pool = arm.new_pool()  # scratch of the torque check
+        self._racket = FramePositions(arm.model, arm.racket_frame)
         c = self.checks
         self.q_lo = arm.q_min + c.position_margin
         self.q_hi = arm.q_max - c.position_margin
@@ -227,70 +238,54 @@ class TrajectoryPlanner:
 
     # -- checking --------------------------------------------------------------------------------
     def check(self, segments: tuple[TrajectorySegment, ...]) -> Plan:
-        """Check positions and speeds (exact extrema), torques and racket-table clearance (grid) of segments."""
+        """Check positions and speeds (exact extrema), torques and racket-table clearance (grid) of segments.
+
+        The extrema of all segments come from one batched call; the first violation in time is reported.
+        """
+        segments = tuple(segments)
+        S = len(segments)
+        q_ext, qd_ext = quintic_extrema(np.concatenate([seg.coeffs for seg in segments], axis=1), 0.0,
+                                        np.repeat([seg.duration_s for seg in segments], 7))
+        q_ext, qd_ext = (Extrema(*(x.reshape(S, 7) for x in e)) for e in (q_ext, qd_ext))
         peak_v = 0.0
         peak_tau = 0.0
         first: LimitViolation | None = None
         for i, seg in enumerate(segments):
-            v, pv, pt = self._check_segment(i, seg)
+            v, pv, pt = self._check_segment(i, seg, Extrema(*(x[i] for x in q_ext)),
+                                            Extrema(*(x[i] for x in qd_ext)))
             peak_v, peak_tau = max(peak_v, pv), max(peak_tau, pt)
             if v is not None and (first is None or v.t_ns < first.t_ns):
                 first = v
         if first is not None:
-            return Plan(tuple(segments), False, first, first.describe(segments[0].t0_ns), peak_v, peak_tau)
-        return Plan(tuple(segments), True, None, None, peak_v, peak_tau)
+            return Plan(segments, False, first, first.describe(segments[0].t0_ns), peak_v, peak_tau)
+        return Plan(segments, True, None, None, peak_v, peak_tau)
 
-    def _check_segment(self, i: int, seg: TrajectorySegment) -> tuple[LimitViolation | None, float, float]:
-        """One segment on a grid of torque_dt_s, with the exact extrema of q and qd between grid points.
+    def _check_segment(self, i: int, seg: TrajectorySegment, q_ext: Extrema,
+                       qd_ext: Extrema) -> tuple[LimitViolation | None, float, float]:
+        """One segment: positions and speeds from their exact extrema (per joint, (7,) each), torques and
+        racket clearance on a grid of torque_dt_s. Returns (earliest violation, peak speed ratio, peak
+        torque ratio).
 
-        Extrema of a joint's q (qd) lie where its qd (qdd) changes sign; each sign change on the grid is
-        located by the secant between the two grid points and refined by a Newton step, and the
-        polynomial is evaluated there, so a peak between grid points is not missed.
+        A position or speed violation is reported at the first time the limit is broken (exact), with the
+        joint's extreme beyond it as the value.
         """
         c = self.checks
-        model, data = self.arm.model, self._data
-        C = seg.coeffs
-        T = seg.duration_s
-        n = max(2, math.ceil(T / c.torque_dt_s) + 1)
-        ts = np.linspace(0.0, T, n)
-        Q, QD, QDD, QDDD = _eval_many(C, ts)
         t0 = seg.t0_ns
         found: list[LimitViolation] = []
 
-        # positions: grid values and extrema (sign changes of qd)
-        q_ext, qj, qt = _refined_extrema(C, ts, QD, QDD, order=0)
-        q_all = np.concatenate([Q.ravel(), q_ext])
-        j_all = np.concatenate([np.tile(np.arange(7), n), qj])
-        t_all = np.concatenate([np.repeat(ts, 7), qt])
-        bad = (q_all < self.q_lo[j_all]) | (q_all > self.q_hi[j_all])
-        if bad.any():
-            k = _earliest(bad, t_all)
-            j = int(j_all[k])
-            lim = self.q_lo[j] if q_all[k] < self.q_lo[j] else self.q_hi[j]
-            found.append(LimitViolation("position", j + 1, float(q_all[k]), float(lim), t0 + round(t_all[k] * 1e9), i))
-        # speeds: grid values and extrema (sign changes of qdd)
-        v_ext, vj, vt = _refined_extrema(C, ts, QDD, QDDD, order=1)
-        v_all = np.concatenate([QD.ravel(), v_ext])
-        jv_all = np.concatenate([np.tile(np.arange(7), n), vj])
-        tv_all = np.concatenate([np.repeat(ts, 7), vt])
-        peak_v = float(np.max(np.abs(v_all) / self.arm.qd_max[jv_all]))
-        bad = np.abs(v_all) > self.qd_lim[jv_all]
-        if bad.any():
-            k = _earliest(bad, tv_all)
-            j = int(jv_all[k])
-            found.append(LimitViolation("velocity", j + 1, float(v_all[k]), float(self.qd_lim[j]),
-                                        t0 + round(tv_all[k] * 1e9), i))
-        # torques (RNEA with armature, plus damping) and racket clearance, on the grid
-        tau = np.empty((n, 7))
-        p_racket = np.empty((n, 3))
-        frame = model.frames[self.arm.racket_frame]
-        placement, parent = frame.placement, frame.parentJoint
-        for k in range(n):
-            tau[k] = pin.rnea(model, data, Q[k], QD[k], QDD[k])
-            if c.check_table:  # (rnea does not update data.oMi) the site is fixed on its parent joint's body
-                pin.forwardKinematics(model, data, Q[k])
-                p_racket[k] = data.oMi[parent].act(placement.translation)
-        tau += model.damping * QD
+        broken = _first_broken(seg.coeffs, seg.duration_s, q_ext, self.q_lo, self.q_hi)
+        if broken is not None:
+            j, value, limit, t = broken
+            found.append(LimitViolation("position", j + 1, value, limit, t0 + round(t * 1e9), i))
+        broken = _first_broken(polynomial_derivative(seg.coeffs), seg.duration_s, qd_ext, -self.qd_lim, self.qd_lim)
+        if broken is not None:
+            j, value, _, t = broken
+            found.append(LimitViolation("velocity", j + 1, value, float(self.qd_lim[j]), t0 + round(t * 1e9), i))
+        peak_v = float(np.max(np.maximum(-qd_ext.lo, qd_ext.hi) / self.arm.qd_max))
+        # torques (the driver's feed-forward) and racket clearance, on the grid
+        ts = sample_times_s(0.0, seg.duration_s, c.torque_dt_s)
+        Q, QD, QDD = eval_quintic(seg.coeffs, ts[:, None])  # (n, 7) each
+        tau = feedforward_torque(self.arm, Q, QD, QDD, self._pool)
         peak_tau = float(np.max(np.abs(tau) / self.arm.tau_max))
         over = np.abs(tau) > self.tau_lim
         if over.any():
@@ -299,6 +294,7 @@ class TrajectoryPlanner:
             found.append(LimitViolation("torque", j + 1, float(tau[k, j]), float(self.tau_lim[j]),
                                         t0 + round(ts[k] * 1e9), i))
         if c.check_table:
+            p_racket = self._racket(Q)
             over_table = (np.abs(p_racket[:, 0]) <= c.table_half_x) & (np.abs(p_racket[:, 1]) <= c.table_half_y)
             low = over_table & (p_racket[:, 2] - c.table_z < c.table_clearance)
             if low.any():
@@ -309,51 +305,21 @@ class TrajectoryPlanner:
         return first, peak_v, peak_tau
 
 
-def _earliest(bad: np.ndarray, t: np.ndarray) -> int:
-    """Index of the earliest True in bad (by time t)."""
-    idx = np.nonzero(bad)[0]
-    return int(idx[np.argmin(t[idx])])
+def _first_broken(coeffs: np.ndarray, T: float, ext: Extrema, lo: np.ndarray,
+                  hi: np.ndarray) -> tuple[int, float, float, float] | None:
+    """The limit of [lo, hi] (7,) that the polynomials coeffs (k, 7) on [0, T] [s] break first, or None.
 
-
-def _refined_extrema(C: np.ndarray, ts: np.ndarray, D: np.ndarray, DD: np.ndarray,
-                     order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Values of the order-th derivative of each joint's quintic where its next derivative D changes sign.
-
-    D, DD: the next two derivatives on the grid ts, shape (n, 7). Returns (values, joints, times).
+    Returns (joint index, the joint's extreme beyond the limit, the limit, first local time beyond it [s]),
+    the earliest over joints and sides (on a tie the lower joint). ext: exact extrema of the same
+    polynomials; only the joints that break a limit are solved for their first time beyond it.
     """
-    k, j = np.nonzero(D[:-1] * D[1:] < 0.0)
-    if k.size == 0:
-        empty = np.zeros(0)
-        return empty, np.zeros(0, dtype=int), empty
-    d0, d1 = D[k, j], D[k + 1, j]
-    t = ts[k] + (ts[k + 1] - ts[k]) * d0 / (d0 - d1)  # secant root
-    # one Newton step on D with the derivative DD, interpolated linearly between the grid points
-    w = (t - ts[k]) / (ts[k + 1] - ts[k])
-    powers = np.vander(t, 6, increasing=True)  # (m, 6)
-    cols = C[:, j]  # (6, m)
-    d_at = np.einsum("mi,im->m", powers, _DER[order + 1] @ cols)
-    dd_at = (1 - w) * DD[k, j] + w * DD[k + 1, j]
-    safe = np.abs(dd_at) > 1e-12
-    t = np.where(safe, t - np.where(safe, d_at / np.where(safe, dd_at, 1.0), 0.0), t)
-    t = np.clip(t, ts[k], ts[k + 1])
-    powers = np.vander(t, 6, increasing=True)
-    values = np.einsum("mi,im->m", powers, _DER[order] @ cols)
-    return values, j, t
-
-
-def _derivative_matrix() -> np.ndarray:
-    """D (6x6): coefficients (ascending) of the derivative of a polynomial are D @ coefficients."""
-    D = np.zeros((6, 6))
-    for p in range(1, 6):
-        D[p - 1, p] = p
-    return D
-
-
-_D1 = _derivative_matrix()
-_DER = [np.eye(6), _D1, _D1 @ _D1, _D1 @ _D1 @ _D1]  # 0th..3rd derivative operators on coefficients
-
-
-def _eval_many(coeffs: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """q, qd, qdd, qddd of a quintic (6, 7) at the times ts (n,): arrays (n, 7)."""
-    P = np.vander(ts, 6, increasing=True)  # (n, 6): t^0..t^5
-    return P @ coeffs, P @ (_DER[1] @ coeffs), P @ (_DER[2] @ coeffs), P @ (_DER[3] @ coeffs)
+    bad = np.concatenate([ext.lo < lo, ext.hi > hi])
+    if not bad.any():
+        return None
+    k = np.flatnonzero(bad)
+    j, upper = k % 7, k >= 7
+    limit = np.concatenate([lo, hi])[k]
+    t = first_times_beyond(coeffs[:, j], limit, upper, 0.0, T)
+    t = np.where(np.isnan(t), np.concatenate([ext.t_lo, ext.t_hi])[k], t)  # a touch lost to rounding: the peak
+    m = int(np.lexsort((j, t))[0])
+    return int(j[m]), float(np.concatenate([ext.lo, ext.hi])[k[m]]), float(limit[m]), float(t[m])

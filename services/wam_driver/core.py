@@ -38,12 +38,11 @@ import operator
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import ArrayLike
 
 from interfaces.messages import N_JOINTS, JointTrajectory, WamState, WamStatus
 from interfaces.trajectory import JointSample, eval_quintic, evaluate, quintic_coeffs, time_span_ns
-from services.arm_model import ArmModel, load_arm_model
+from services.arm_model import ArmModel, feedforward_torque, load_arm_model
 from services.wam_driver.config import DriverConfig
 from services.wam_driver.safety import TrajectoryChecker, clamp_torque, malformed_reason, state_fault
 
@@ -144,9 +143,7 @@ class DriverCore:
         """config: defaults if None; arm: a loaded model to share (default: load config.model_path)."""
         self.config = config = config if config is not None else DriverConfig()
         self.arm = arm = arm if arm is not None else load_arm_model(config.model_path)
-        self._model = arm.model
-        self._data = arm.model.createData()
-        self._damping = arm.model.damping.copy()
+        self._pool = arm.new_pool()  # for feedforward_torque, the planner's and the checker's inverse dynamics
         self._kp = np.array(config.kp)
         self._kd = np.array(config.kd)
         self._tau_max = arm.tau_max.copy()
@@ -253,7 +250,7 @@ class DriverCore:
         sample, entry = self._desired(now_ns)
         q_d, qd_d, qdd_d = sample
         q, qd = self._q, self._qd
-        tau_ff = pin.rnea(self._model, self._data, q_d, qd_d, qdd_d) + self._damping * qd_d
+        tau_ff = feedforward_torque(self.arm, q_d[None], qd_d[None], qdd_d[None], self._pool)[0]
         tau_req = tau_ff + self._kp * (q_d - q) + self._kd * (qd_d - qd)
         if not np.isfinite(tau_req).all():  # cannot happen with checked inputs; never send it if it does
             self._set_fault("fault_control", "control law produced a non-finite torque")

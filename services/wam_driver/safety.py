@@ -4,8 +4,10 @@
   gaps between segments) never gets near the arm. Decoding from the bus already checks this; the driver
   checks again because in-process callers can hand it anything.
 - `TrajectoryChecker`: the part of a trajectory that will run must stay inside the joint limits less a
-  margin and within qd_max (both exact: the extremes of each quintic are found from the roots of its
-  derivative), and its feed-forward torque (RNEA + joint damping) must stay within tau_max (sampled).
+  margin and within qd_max (both exact: `interfaces.trajectory.quintic_extrema`, the extremes of each
+  quintic from the roots of its derivative, as the planner checks them), and its feed-forward torque
+  (`services.arm_model.quintic_feedforward_torque`: RNEA + joint damping) must stay within tau_max
+  (sampled).
 - `clamp_torque`: whatever the controller computes, the torque sent is within tau_max.
 - `state_fault`: a measured state far outside the limits (a sensor fault, a collision, a runaway) is a
   fault, as the WAM's own safety module treats a velocity fault.
@@ -13,18 +15,15 @@
 
 from __future__ import annotations
 
-import math
 import operator
 
 import numpy as np
-import pinocchio as pin
 
 from interfaces.messages import CONTIGUITY_NS, MAX_SEGMENT_S, MAX_SEGMENTS, N_JOINTS, JointTrajectory, TrajectorySegment
-from services.arm_model import ArmModel
+from interfaces.trajectory import quintic_extrema, sample_times_s
+from services.arm_model import ArmModel, quintic_feedforward_torque
 from services.wam_driver.config import DriverConfig
 
-_D1 = np.array([1.0, 2.0, 3.0, 4.0, 5.0])  # d/dt of a quintic: coefficient factors of a1..a5
-_D2 = np.array([2.0, 6.0, 12.0, 20.0])  # d2/dt2: factors of a2..a5
 #: Rounding allowance of the limit checks [rad, rad/s]: a plan that ends exactly on a limit is not refused
 #: for the last bit of a polynomial evaluation (the margins are the safety, not this).
 LIMIT_EPS = 1e-9
@@ -69,50 +68,12 @@ def _span(seg: TrajectorySegment, from_ns: int) -> tuple[float, float] | None:
     return max(0.0, (from_ns - seg.t0_ns) / 1e9), seg.end_ns / 1e9 - seg.t0_ns / 1e9
 
 
-def _roots_in(dc: np.ndarray, ta: float, tb: float) -> np.ndarray:
-    """Real parts of the roots of the polynomials dc (ascending, (d+1, n)) clipped to [ta, tb] -> (n, d).
-
-    One batched eigenvalue call on the companion matrices (in time scaled by tb, for conditioning);
-    np.roots only for a polynomial whose leading coefficient vanishes. All roots' real parts are kept: a
-    spurious candidate only adds a sample, and a double root (complex by rounding) is never lost.
-    """
-    d, n = dc.shape[0] - 1, dc.shape[1]
-    out = np.full((n, d), ta)
-    scale = tb if tb > 0 else 1.0
-    u = dc * scale ** np.arange(d + 1)[:, None]
-    size = np.abs(u).max(axis=0)
-    regular = np.abs(u[-1]) > 1e-9 * size
-    if regular.any():
-        monic = u[:-1, regular] / u[-1, regular]  # (d, g)
-        companion = np.zeros((monic.shape[1], d, d))
-        companion[:, np.arange(1, d), np.arange(d - 1)] = 1.0
-        companion[:, :, -1] = -monic.T
-        out[regular] = np.linalg.eigvals(companion).real * scale
-    for j in np.flatnonzero(~regular & (size > 0)):
-        roots = np.roots(u[::-1, j]).real * scale
-        out[j, :len(roots)] = roots
-    return np.clip(out, ta, tb)
-
-
-def _extremes(c: np.ndarray, ta: float, tb: float) -> tuple[np.ndarray, ...]:
-    """Per column of c (ascending coefficients (k, n)) on [ta, tb]: (min, t_min, max, t_max), exact."""
-    k = c.shape[0]
-    t = np.concatenate([np.full((c.shape[1], 2), (ta, tb)), _roots_in(c[1:] * np.arange(1, k)[:, None], ta, tb)],
-                       axis=1)
-    v = np.zeros_like(t)
-    for a in c[::-1]:
-        v = v * t + a[:, None]
-    rows = np.arange(c.shape[1])
-    i_min, i_max = v.argmin(axis=1), v.argmax(axis=1)
-    return v[rows, i_min], t[rows, i_min], v[rows, i_max], t[rows, i_max]
-
-
 class TrajectoryChecker:
     """Joint position, speed and feed-forward torque limits of a trajectory, from a given time on."""
 
     def __init__(self, arm: ArmModel, config: DriverConfig) -> None:
         self.arm = arm
-        self._data = arm.model.createData()
+        self._pool = arm.new_pool()  # scratch of the torque check
         self.q_lo = arm.q_min + config.q_margin_rad
         self.q_hi = arm.q_max - config.q_margin_rad
         self.margin = config.q_margin_rad
@@ -136,53 +97,48 @@ class TrajectoryChecker:
         return None if reason is None else ("torque", reason)
 
     def _check_kinematics(self, traj: JointTrajectory, from_ns: int, t_start: int) -> str | None:
-        for i, seg in enumerate(traj.segments):
-            span = _span(seg, from_ns)
-            if span is None:
-                continue
-            ta, tb = span
+        """Joint positions and speeds of the part that runs, from their exact extrema (all segments at once)."""
+        spans = [(i, seg, span) for i, seg in enumerate(traj.segments) if (span := _span(seg, from_ns)) is not None]
+        if not spans:
+            return None
+        n = len(spans)
+        q_ext, qd_ext = quintic_extrema(np.concatenate([seg.coeffs for _, seg, _ in spans], axis=1),
+                                        np.repeat([span[0] for _, _, span in spans], N_JOINTS),
+                                        np.repeat([span[1] for _, _, span in spans], N_JOINTS))
+        lo, t_lo, hi, t_hi = (x.reshape(n, N_JOINTS) for x in q_ext)
+        dlo, t_dlo, dhi, t_dhi = (x.reshape(n, N_JOINTS) for x in qd_ext)
+        for k, (i, seg, _) in enumerate(spans):  # segment by segment: positions first, then speeds
             at = (seg.t0_ns - t_start) / 1e9  # segment start, in s after the trajectory's start
-            lo, t_lo, hi, t_hi = _extremes(seg.coeffs, ta, tb)
-            low, high = lo < self.q_lo - LIMIT_EPS, hi > self.q_hi + LIMIT_EPS
+            low, high = lo[k] < self.q_lo - LIMIT_EPS, hi[k] > self.q_hi + LIMIT_EPS
             if low.any() or high.any():
                 j = int(np.argmax(low | high))
-                value, t, limit = (lo[j], t_lo[j], self.arm.q_min[j]) if low[j] else (hi[j], t_hi[j], self.arm.q_max[j])
+                value, t, limit = ((lo[k, j], t_lo[k, j], self.arm.q_min[j]) if low[j]
+                                   else (hi[k, j], t_hi[k, j], self.arm.q_max[j]))
                 return (f"joint {j + 1} reaches {value:.4f} rad at {at + t:.3f} s (segment {i}), beyond its "
                         f"limit {limit:+.3f} rad {'plus' if low[j] else 'less'} the margin {self.margin} rad")
-            dlo, t_dlo, dhi, t_dhi = _extremes(seg.coeffs[1:] * _D1[:, None], ta, tb)
-            fast = np.maximum(-dlo, dhi) > self.qd_max + LIMIT_EPS
+            fast = np.maximum(-dlo[k], dhi[k]) > self.qd_max + LIMIT_EPS
             if fast.any():
                 j = int(np.argmax(fast))
-                value, t = (dlo[j], t_dlo[j]) if -dlo[j] > dhi[j] else (dhi[j], t_dhi[j])
+                value, t = (dlo[k, j], t_dlo[k, j]) if -dlo[k, j] > dhi[k, j] else (dhi[k, j], t_dhi[k, j])
                 return (f"joint {j + 1} reaches {value:+.3f} rad/s at {at + t:.3f} s (segment {i}), beyond "
                         f"its speed limit {self.qd_max[j]} rad/s")
         return None
 
     def sample_times(self, traj: JointTrajectory, from_ns: int) -> list[tuple[int, np.ndarray]]:
-        """(segment index, local times [s]) at which the torque check evaluates the trajectory."""
-        spans = [(i, _span(seg, from_ns)) for i, seg in enumerate(traj.segments)]
-        spans = [(i, s) for i, s in spans if s is not None]
+        """(segment index, local times [s]) at which the torque check evaluates the trajectory.
+
+        At most dt_s apart, sparser if the part that runs would need more than max_samples.
+        """
+        spans = [(i, s) for i, seg in enumerate(traj.segments) if (s := _span(seg, from_ns)) is not None]
         total = sum(tb - ta for _, (ta, tb) in spans)
         dt = max(self.dt_s, total / self.max_samples)
-        out = []
-        for i, (ta, tb) in spans:
-            n = max(1, math.ceil((tb - ta) / dt))
-            out.append((i, np.linspace(ta, tb, n + 1)))  # both ends: boundaries are where torques jump
-        return out
+        return [(i, sample_times_s(ta, tb, dt)) for i, (ta, tb) in spans]
 
     def _check_torques(self, traj: JointTrajectory, from_ns: int, t_start: int) -> str | None:
-        model, data, damping = self.arm.model, self._data, self.arm.model.damping
+        """Feed-forward torque of the part that runs, at the sample times, within tau_limit."""
         for i, t in self.sample_times(traj, from_ns):
             seg = traj.segments[i]
-            c = seg.coeffs
-            tc = t[:, None]
-            q = _poly_rows(c, tc)
-            qd = _poly_rows(c[1:] * _D1[:, None], tc)
-            qdd = _poly_rows(c[2:] * _D2[:, None], tc)
-            tau = np.empty_like(q)
-            for k in range(len(t)):
-                tau[k] = pin.rnea(model, data, q[k], qd[k], qdd[k])
-            tau += damping * qd
+            tau = quintic_feedforward_torque(self.arm, seg.coeffs, t, self._pool)
             over = np.abs(tau) > self.tau_limit
             if over.any():
                 k = int(np.argmax(over.any(axis=1)))
@@ -192,14 +148,6 @@ class TrajectoryChecker:
                 return (f"joint {j + 1} needs {tau[k, j]:+.2f} N m at {at:.3f} s (segment {i}), beyond its torque "
                         f"limit {self.tau_limit[j]:.2f} N m{share}")
         return None
-
-
-def _poly_rows(c: np.ndarray, tc: np.ndarray) -> np.ndarray:
-    """Polynomials with ascending coefficient rows c (k, n) at times tc (m, 1) -> (m, n)."""
-    out = np.zeros((tc.shape[0], c.shape[1]))
-    for a in c[::-1]:
-        out = out * tc + a
-    return out
 
 
 def clamp_torque(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -125,7 +125,7 @@ def test_state_fault(arm):
 
 
 def test_extremes_match_dense_sampling_also_for_degenerate_polynomials():
-    from services.wam_driver.safety import _extremes
+    from interfaces.trajectory import polynomial_extrema  # what the checker finds the extremes with
 
     rng = np.random.default_rng(5)
     for _ in range(50):
@@ -134,7 +134,7 @@ def test_extremes_match_dense_sampling_also_for_degenerate_polynomials():
         c[2:, 1] = 0.0  # linear
         c[5, 2] = 0.0  # quartic
         ta, tb = sorted(rng.uniform(0, 3, 2))
-        lo, t_lo, hi, t_hi = _extremes(c, ta, tb)
+        lo, t_lo, hi, t_hi = polynomial_extrema(c, ta, tb)
         t = np.linspace(ta, tb, 20001)[:, None]
         v = sum(c[k] * t**k for k in range(6))
         np.testing.assert_allclose(lo, v.min(axis=0), atol=1e-6 * (1 + np.abs(v).max()))
