@@ -6,14 +6,14 @@ change. If no state comes for `state_timeout_ns` of wall time (realtime), the co
 extrapolated time, its state watchdog trips, and no torque is sent; when states come back (a stall, not a
 dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. When the
 backend names a trajectory that must be in force before a state is answered (`Backend.command_barrier`: a
-lockstep simulation does, a real arm never), the loop waits for it.
+lockstep simulation does, a real arm never), the loop waits for it and takes in no later one yet.
 """
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
+from collections import deque
 
 from interfaces import keys
 from interfaces.messages import JointTrajectory
@@ -33,7 +33,7 @@ class DriverNode:
         self.lockstep = lockstep
         self.core = DriverCore(config)
         self.backend = create_backend(config, service=service, lockstep=lockstep)
-        self._trajectories: queue.Queue[JointTrajectory] = queue.Queue()
+        self._trajectories: deque[JointTrajectory] = deque()  # received, not yet taken in (seq order)
         self._received_seq = -1
         self._received = threading.Condition()
         self._pub_state = service.publisher(keys.WAM_STATE)
@@ -41,10 +41,20 @@ class DriverNode:
         service.subscribe(keys.PLANNER_TRAJECTORY, self._on_trajectory)
 
     def _on_trajectory(self, _key: str, msg: JointTrajectory) -> None:
-        self._trajectories.put(msg)
         with self._received:
+            self._trajectories.append(msg)
             self._received_seq = max(self._received_seq, msg.seq)
             self._received.notify_all()
+
+    def _take_trajectories(self, up_to_seq: int | None) -> list[JointTrajectory]:
+        """The trajectories received and not yet taken in; with a barrier, only those up to its seq: a
+        trajectory the planner made from a frame set that is not due yet waits for the tick that names it,
+        exactly as the in-process harness hands it over (runtime/lockstep.py)."""
+        with self._received:
+            taken = []
+            while self._trajectories and (up_to_seq is None or self._trajectories[0].seq <= up_to_seq):
+                taken.append(self._trajectories.popleft())
+            return taken
 
     def _wait_for_trajectory(self, seq: int, timeout_s: float = 30.0) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -66,6 +76,7 @@ class DriverNode:
         try:
             while not service.stopping.is_set():
                 fresh = backend.wait_for_state(timeout_s)
+                barrier: int | None = None
                 if fresh:
                     if core.fault_kind == "fault_state_timeout":
                         # the arm's state stream stalled and came back: re-arm and hold where the arm is
@@ -76,15 +87,14 @@ class DriverNode:
                     last_stamp, last_wall = reading.stamp_ns, time.monotonic_ns()
                     core.on_state(reading.stamp_ns, reading.q, reading.qd)
                     now_ns = reading.stamp_ns
-                    required = backend.command_barrier()
-                    if required is not None and not self._wait_for_trajectory(required):
-                        service.warning("lockstep: trajectory never arrived", seq=required)
+                    barrier = backend.command_barrier()
+                    if barrier is not None and not self._wait_for_trajectory(barrier):
+                        service.warning("lockstep: trajectory never arrived", seq=barrier)
                 elif last_stamp is None or self.lockstep:
                     continue  # nothing to answer
                 else:  # realtime and the arm went silent: let the state watchdog judge at the wall-clock time
                     now_ns = last_stamp + time.monotonic_ns() - last_wall
-                while not self._trajectories.empty():
-                    msg = self._trajectories.get()
+                for msg in self._take_trajectories(barrier):
                     verdict = core.on_trajectory(msg, now_ns)
                     if not verdict.accepted:
                         service.warning("trajectory refused", seq=msg.seq, reason=verdict.reason)

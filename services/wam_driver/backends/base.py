@@ -119,9 +119,10 @@ class Backend(abc.ABC):
         return True
 
     def command_barrier(self) -> int | None:
-        """The seq of the trajectory the driver must hold before it answers the state just read, or None:
-        answer at once. An arm clocked by a lockstep simulation names one (runtime/lockstep.py), so that a
-        seed gives the same run every time; a real arm never does, and this default is its answer."""
+        """The seq of the trajectory the driver must hold before it answers the state just read, and the
+        newest it may take in for it (-1: none yet); None: no barrier, answer at once with whatever has come.
+        An arm clocked by a lockstep simulation names one (runtime/lockstep.py), so that a seed gives the
+        same run every time; a real arm never does, and this default is its answer."""
         return None
 
     def write(self, tau: ArrayLike) -> np.ndarray:

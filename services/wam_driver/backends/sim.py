@@ -52,8 +52,11 @@ class SimBackend(Backend):
         self._publisher: Any = None
 
     def command_barrier(self) -> int | None:
-        """Lockstep: the trajectory the driver must hold to answer the tick last read (None in realtime)."""
-        return self._barrier
+        """Lockstep: the trajectory the driver must hold to answer the tick last read, -1 while the planner
+        has sent none for a frame set that is due (None in realtime: no barrier)."""
+        if not self._lockstep:
+            return None
+        return -1 if self._barrier is None else self._barrier
 
     def _on_tick(self, _key: str, msg: LockstepTick) -> None:
         with self._cond:
