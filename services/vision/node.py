@@ -3,8 +3,9 @@
 Sources: `sim` (CameraFrames and calibrations from sim_bridge over Zenoh) or `capture` (real cameras or
 video files through OpenCV VideoCapture, with calibration files in OpenCV's YAML format; docs in
 services/vision/README.md). Every frame set gets exactly one answer, `p_WB` nil when the ball was not
-seen, so that the planner, and lockstep, can count on it; a set a camera never completes is answered from
-the cameras it has after `frame_set_timeout_ms`.
+seen, so that the planner, and lockstep, can count on it. In realtime a set a camera never completes is
+answered from the cameras it has after `frame_set_timeout_ms`; in lockstep every set completes (the world
+publishes its frames blocking), and vision waits for it.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class VisionNode:
     def __init__(self, config: VisionNodeConfig, service: Service, lockstep: bool) -> None:
         self.config = config
         self.service = service
+        self.lockstep = lockstep
         self._payloads: queue.Queue[bytes] = queue.Queue()
         self._calibrations: dict[str, CameraCalibration] = {}
         self._cal_lock = threading.Lock()
@@ -70,7 +72,11 @@ class VisionNode:
             try:
                 payload = self._payloads.get(timeout=timeout_s)
             except queue.Empty:
-                self._answer(core, assembler.flush())  # a camera stopped: answer what there is
+                # Realtime: a camera stopped, answer what there is. Lockstep: every frame of a set comes
+                # (the world publishes them blocking), however late a loaded machine delivers it; answering
+                # early by the wall clock would make the run depend on the machine's load.
+                if not self.lockstep:
+                    self._answer(core, assembler.flush())
                 continue
             frame = core.decode_frame(payload)
             if frame is None:
