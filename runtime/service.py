@@ -56,17 +56,25 @@ def counter_name(key: str, what: str) -> str:
 
 
 class Publisher:
-    """Encodes and puts messages on one key, counting them."""
+    """Encodes and puts messages on one key, counting them.
+
+    The put and its count happen under the publisher's lock, which a counters reply holds too (see
+    `Service._on_counters_query`): a count is then never one behind a message already on its way.
+    """
 
     def __init__(self, service: Service, key: str, *, block: bool) -> None:
         congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self._pub = service.session.declare_publisher(key, congestion_control=congestion)
         self._service = service
         self._count = counter_name(key, "out")
+        self.lock = threading.Lock()
+        service._publishers.append(self)
 
     def put(self, msg: Message) -> None:
-        self._pub.put(encode(msg))
-        self._service.count(self._count)
+        payload = encode(msg)
+        with self.lock:
+            self._pub.put(payload)
+            self._service.count(self._count)
 
     def has_subscribers(self) -> bool:
         """Whether a subscriber is reachable: a lockstep publisher must not talk before anyone listens."""
@@ -85,6 +93,7 @@ class Service:
         self._counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._declared: list[Any] = []
+        self._publishers: list[Publisher] = []
         self.session = open_session(bus) if session is None else session
         self._declared.append(self.session.declare_queryable(admin_counters_key(name), self._on_counters_query))
         self._token: zenoh.LivelinessToken | None = None
@@ -177,8 +186,14 @@ class Service:
             return dict(self._counters)
 
     def _on_counters_query(self, query: zenoh.Query) -> None:
-        reply = ServiceCounters(stamp_ns=time.time_ns(), service=self.name, counters=self.counters())
-        query.reply(admin_counters_key(self.name), encode(reply))
+        """Reply with the counters, read and sent while no publisher is between a put and its count and
+        none puts: a subscriber that gets this reply over the same link as the messages (tt record) has
+        then received exactly the `<key>_out` messages it counts, less any that were lost."""
+        with contextlib.ExitStack() as held:
+            for publisher in list(self._publishers):  # always in the same order: no two replies deadlock
+                held.enter_context(publisher.lock)
+            reply = ServiceCounters(stamp_ns=time.time_ns(), service=self.name, counters=self.counters())
+            query.reply(admin_counters_key(self.name), encode(reply))
 
     def info(self, message: str, **fields: Any) -> None:
         self.log.info(message, extra={"fields": fields})

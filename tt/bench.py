@@ -5,18 +5,27 @@ By default the real multi-process stack (router, sim_bridge, wam_driver, vision,
 loopback port; `--inprocess` runs the same cores in one process in the lockstep step order instead
 (faster, and the only way to use `--ball-source truth`, which skips rendering and vision: the planner
 then gets the true ball with 2 mm noise). Writes results.json, report.md and PNG plots to --out.
+
+`--workers N` cuts the balls into chunks that fresh stacks serve N at a time, on this machine or a Dask
+cluster (tt/workers.py); the outcomes are the same for every N.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import os
+import random
 import shlex
 import signal
+import socket
 import sys
+import tempfile
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,16 +38,98 @@ from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
 from runtime.service import query_counters
 from sim_bridge.config import SimBridgeConfig
 from tt.inprocess import BallRecord, InProcessStack
-from tt.report import summarize, timing_plots, write_results
+from tt.report import summarize, timing_plots, timing_summary, write_results
 from tt.up import Stack
+from tt.workers import DEFAULT_CHUNK_BALLS, ChunkJob, ChunkResult, describe, run_bench
 
 
 def free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+#: Where a bench's router may listen: loopback ports below Linux's default ephemeral range (32768-60999),
+#: which the kernel never hands to a peer's port-0 listener.
+BENCH_PORTS = range(20000, 32000)
+PORT_LOCK_DIR = Path(tempfile.gettempdir()) / "tt-bench-ports"
+
+
+def _ephemeral_ports() -> range:
+    try:
+        low, high = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    except (OSError, ValueError):
+        low, high = 32768, 60999
+    return range(low, high + 1)
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+@contextlib.contextmanager
+def reserved_port() -> Iterator[int]:
+    """A loopback port for a bench's router that no other `tt bench` on this host takes while it runs.
+
+    `free_port` alone races: it releases the port before the router binds it, and a second bench (or any
+    port-0 listener) can take it in between; two stacks would then share a router and hear each other.
+    Here the port comes from outside the ephemeral range, and an exclusive flock on a file per port, held
+    until the stack has stopped, keeps concurrent benches apart (the kernel drops it if the process dies)."""
+    PORT_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    ephemeral = _ephemeral_ports()
+    candidates = [p for p in BENCH_PORTS if p not in ephemeral] or [free_port()]
+    rng = random.Random()  # OS entropy: which port is no part of the run's seeded draws
+    for _ in range(200):
+        port = rng.choice(candidates)
+        lock = open(PORT_LOCK_DIR / f"{port}.lock", "w")  # noqa: SIM115 (held across the yield)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        if not _bindable(port):
+            lock.close()
+            continue
+        try:
+            yield port
+        finally:
+            lock.close()
+        return
+    raise RuntimeError(f"no free loopback port for the bench's router in {BENCH_PORTS}")
+
+
+#: The multi-process stacks this process is running, so that a Dask worker that is closed under a running
+#: chunk can stop them (tt/workers.py); `run_multiprocess` adds and removes its own.
+_live_stacks: set[Stack] = set()
+_live_lock = threading.Lock()
+
+
+def stop_live_stacks() -> None:
+    """Stop every multi-process stack this process is running (their processes run in their own sessions,
+    so nothing else would stop them)."""
+    with _live_lock:
+        stacks = list(_live_stacks)
+    for stack in stacks:
+        stack.stop_all()
+
+
+def ball_printer(total: int) -> Callable[[int, str], None]:
+    """The progress line per decided ball (bad serves not shown), with the running return rate."""
+    count = [0, 0]
+
+    def on_ball(ball_id: int, outcome: str) -> None:
+        if outcome == "bad_serve":
+            return
+        count[0] += 1
+        count[1] += outcome == "returned"
+        print(f"ball {count[0]}/{total} (id {ball_id}): {outcome:10s} return rate {count[1]}/{count[0]} "
+              f"({100 * count[1] / count[0]:.0f} %)", flush=True)
+    return on_ball
 
 
 #: The timing probes listen for at least this much sim time, and at most this much [ns].
@@ -65,16 +156,23 @@ class Collector:
 
         The probes (every control tick, torque, frame and driver state) cost this listener and the router
         about a fifth of a core, which a 2-core machine needs for the stack itself; `probes_done` says when
-        they have seen enough (hop latencies and the first returned stroke) to be undeclared."""
+        they have seen enough (hop latencies and the first returned stroke) to be undeclared. The frame
+        probe comes later, from `attach_frame_probe`."""
         def declare(pairs):
             return [session.declare_subscriber(key, self._wrap(fn)) for key, fn in pairs]
 
         records = declare(((keys.SIM_OUTCOME, self._on_outcome), (keys.SIM_BALL_TRUTH, self._on_truth),
                            (keys.PLANNER_STATUS, self._on_status), (keys.VISION_BALL, self._on_observation)))
-        probes = declare(((keys.WAM_STATE, self._on_wam_state),
-                          (keys.camera_frame_key("cam_left"), self._on_frame), (keys.SIM_WAM_STATE, self._on_tick),
+        probes = declare(((keys.WAM_STATE, self._on_wam_state), (keys.SIM_WAM_STATE, self._on_tick),
                           (keys.SIM_WAM_TORQUE, self._on_torque)))
         return records, probes
+
+    def attach_frame_probe(self, session: Any) -> Any:
+        """The frame probe, declared once the world ticks: sim_bridge starts lockstep when its frames have a
+        subscriber, which must be vision; a bench listening to frames before vision subscribes would let
+        the first frame set go unanswered and stall the run (seen when vision started last on a busy
+        machine)."""
+        return session.declare_subscriber(keys.camera_frame_key("cam_left"), self._wrap(self._on_frame))
 
     def probes_done(self, min_sim_ns: int = PROBE_MIN_SIM_NS, max_sim_ns: int = PROBE_MAX_SIM_NS) -> bool:
         """Enough timing samples: `min_sim_ns` of sim time and one returned ball's whole stroke (1 s past its
@@ -163,8 +261,16 @@ class Collector:
                 for name, d in self.hop_latency_samples_ms().items()}
 
 
-def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallRecord], dict[str, Any]]:
-    port = free_port()
+def run_multiprocess(args: argparse.Namespace, out: Path, *, on_ball: Callable[[int, str], None] | None = None,
+                     count_bad_serves: bool = False) -> tuple[list[BallRecord], dict[str, Any]]:
+    """Serve `args.balls` balls (bad serves count only with `count_bad_serves`) to the processes on a
+    reserved loopback port; `on_ball(ball_id, outcome)` per decided ball (default: a progress line)."""
+    with reserved_port() as port:
+        return _run_multiprocess(args, out, port, on_ball or ball_printer(args.balls), count_bad_serves)
+
+
+def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: Callable[[int, str], None],
+                      count_bad_serves: bool) -> tuple[list[BallRecord], dict[str, Any]]:
     endpoint = f"tcp/127.0.0.1:{port}"
     sim_args = ["-e", endpoint, "--run-mode", args.mode, "--seed", str(args.seed)]
     if args.serves:
@@ -176,6 +282,8 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         extra[svc.name] = ["-e", endpoint, "--run-mode", args.mode]
     stack = Stack(args.config, extra, log_file=out / "stack.log")
     collector = Collector()
+    with _live_lock:
+        _live_stacks.add(stack)
     stack.start(graph.ROUTER, "tt.router")
     session = None
     try:
@@ -193,12 +301,17 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         started, sim0, probes_sim_s = time.monotonic(), None, None
         progress: list[tuple[float, float]] = []  # (wall [s], sim [s]) since the first tick, for the RTF plot
         shown = 0
+        frame_probe = None
         while True:
             dead = stack.dead()
             if dead:
                 raise RuntimeError(f"{dead[0]} exited with code {dead[1]} (log: {out / 'stack.log'})")
+            if frame_probe is None and sim0 is not None and collector.probing:
+                frame_probe = collector.attach_frame_probe(session)
+                probes.append(frame_probe)
             with collector.lock:
-                decided = [b for b in collector.decided if collector.records[b].outcome != "bad_serve"]
+                decided = [b for b in collector.decided
+                           if count_bad_serves or collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
                     sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
                 if sim0 is not None and (not progress or time.monotonic() - wall0 >= progress[-1][0] + 0.5):
@@ -209,14 +322,11 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
                     probes = []
                     collector.probing = False
                     probes_sim_s = (collector.sim_ns - sim0) / 1e9
-                new = decided[shown:]
-                rows = [(b, collector.records[b].outcome) for b in new]
-            for i, (b, outcome) in enumerate(rows, start=shown + 1):
-                ret = sum(collector.records[x].outcome == "returned" for x in decided[:i])
-                print(f"ball {i}/{args.balls} (id {b}): {outcome:10s} return rate {ret}/{i} "
-                      f"({100 * ret / i:.0f} %)", flush=True)
-            shown = len(decided)
-            if shown >= args.balls:
+                rows = [(b, collector.records[b].outcome) for b in collector.decided[shown:]]
+                shown = len(collector.decided)
+            for b, outcome in rows:
+                on_ball(b, outcome)
+            if len(decided) >= args.balls:
                 break
             time.sleep(0.05)
         wall = time.monotonic() - wall0
@@ -263,33 +373,92 @@ def run_multiprocess(args: argparse.Namespace, out: Path) -> tuple[list[BallReco
         if session is not None:
             session.close()
         stack.stop_all()
+        with _live_lock:
+            _live_stacks.discard(stack)
     extra_meta["stroke"] = stroke
     return records, extra_meta
 
 
-def run_inprocess(args: argparse.Namespace) -> tuple[list[BallRecord], dict[str, Any]]:
+def run_inprocess(args: argparse.Namespace, *, on_ball: Callable[[int, str], None] | None = None,
+                  count_bad_serves: bool = False) -> tuple[list[BallRecord], dict[str, Any]]:
+    """Serve `args.balls` balls to InProcessStack; the meta's `timing_samples_ms` (every call's time) is
+    for merging chunks, and `main` drops it."""
     stack = InProcessStack(args.config, ball_source=args.ball_source, seed=args.seed,
                            serves_file=args.serves, record_stroke=True, serve_protocol=args.serve_protocol)
-    count = [0, 0]
-
-    def progress(o):
-        if o.outcome == "bad_serve":
-            return
-        count[0] += 1
-        count[1] += o.outcome == "returned"
-        print(f"ball {count[0]}/{args.balls} (id {o.ball_id}): {o.outcome:10s} return rate {count[1]}/{count[0]} "
-              f"({100 * count[1] / count[0]:.0f} %)", flush=True)
-
-    records = stack.run(args.balls, on_outcome=progress)
+    show = on_ball or ball_printer(args.balls)
+    try:
+        records = stack.run(args.balls, on_outcome=lambda o: show(o.ball_id, o.outcome),
+                            count_bad_serves=count_bad_serves)
+    finally:
+        stack.close()
     st = stack.stats
     sim_s = stack.world.time_ns / 1e9
-    timings = {name: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
-               for name, v in (("planner_ms", st.planner_ms), ("vision_ms", st.vision_ms),
-                               ("driver_ms", [x / 1e3 for x in st.driver_us])) if v}
+    samples_ms = {"planner_ms": st.planner_ms, "vision_ms": st.vision_ms,
+                  "driver_ms": [x / 1e3 for x in st.driver_us]}
     return records, {"sim_time_s": sim_s, "wall_time_s": st.wall_s, "real_time_factor": sim_s / st.wall_s,
-                     "timings_ms": timings, "stroke": (stack.stroke, stack.stages),
+                     "timings_ms": timing_summary(samples_ms), "timing_samples_ms": samples_ms,
+                     "stroke": (stack.stroke, stack.stages),
                      "counters": {"planner": vars(stack.planner.counters),
                                   "driver": {k: v for k, v in stack.driver.counters.items() if v}}}
+
+
+_one_stack = threading.Lock()  # a worker process runs one stack at a time, even given several threads
+
+
+def run_chunk(job: ChunkJob, on_ball: Callable[[int, str], None] | None = None) -> ChunkResult:
+    """Serve one chunk of `tt bench --workers` (tt/workers.py) to a fresh stack: on a Dask worker, or in
+    this process for --workers 1."""
+    if not Path(job.config).is_file():
+        raise FileNotFoundError(f"no deployment file {job.config} on {socket.gethostname()}: every worker host "
+                                "needs the checkout at the same path")
+    started, cpu0_s = time.perf_counter(), time.process_time()
+    with _one_stack:
+        out_dir = Path(job.out_dir)
+        if job.serves is not None or not job.inprocess:  # files to write: the serve slice, stack.log
+            out_dir = _writable_dir(out_dir)
+        serves_file = None
+        if job.serves is not None:
+            from sim_bridge.launcher import BallState, write_serve_file
+
+            serves_file = out_dir / "serves.json"
+            write_serve_file(serves_file, [BallState(tuple(s["p_WB"]), tuple(s["v_WB"]), tuple(s["w_WB"]))
+                                           for s in job.serves])
+        c = job.chunk
+        args = argparse.Namespace(config=Path(job.config), balls=c.balls, seed=c.seed, serves=serves_file,
+                                  ball_source=job.ball_source, serve_protocol=job.serve_protocol, mode=job.mode)
+        quiet = on_ball or (lambda _ball_id, _outcome: None)
+        count_bad_serves = job.serves is not None  # a slice is done when each of its serves has an outcome
+        if job.inprocess:
+            records, meta = run_inprocess(args, on_ball=quiet, count_bad_serves=count_bad_serves)
+        else:
+            records, meta = run_multiprocess(args, out_dir, on_ball=quiet, count_bad_serves=count_bad_serves)
+    records = sorted(records, key=lambda r: r.ball_id)
+    meta["stroke"] = _trim_stroke(records, meta.get("stroke") or ([], []))
+    return ChunkResult(c, records, meta, time.perf_counter() - started, socket.gethostname(), os.getpid(),
+                       str(out_dir), time.process_time() - cpu0_s)
+
+
+def _writable_dir(path: Path) -> Path:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    except OSError:  # a cluster host without the main host's folders
+        return Path(tempfile.mkdtemp(prefix="tt-bench-chunk-"))
+
+
+#: Sim time kept around a chunk's first return for `stroke_plot` (its window, and a little more) [ns].
+STROKE_BEFORE_NS, STROKE_AFTER_NS = 1_300_000_000, 1_100_000_000
+
+
+def _trim_stroke(records: list[BallRecord], stroke: tuple[list, list]) -> tuple[list, list]:
+    """The arm's samples around the chunk's first returned ball only: the plot needs no more, and a whole
+    chunk's 500 Hz samples would cost megabytes to send back."""
+    q_hist, stages = stroke
+    hit = next((r.racket_contact_ns for r in records if r.outcome == "returned" and r.racket_contact_ns), None)
+    if hit is None:
+        return [], []
+    t0, t1 = hit - STROKE_BEFORE_NS, hit + STROKE_AFTER_NS
+    return [s for s in q_hist if t0 <= s[0] <= t1], [s for s in stages if s[0] <= t1]
 
 
 def stroke_plot(out: Path, records: list[BallRecord], stroke: tuple[list, list]) -> dict[str, str]:
@@ -351,9 +520,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--inprocess", action="store_true", help="all cores in one process, lockstep order")
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for results and plots")
+    parser.add_argument("--workers", type=int,
+                        help="cut the balls into chunks, each served by a fresh stack, and run N chunks at a time "
+                             "(1: one after another in this process; more: a Dask cluster); the outcomes are the "
+                             "same for every N but differ from a run without --workers (one stack for all balls)")
+    parser.add_argument("--chunk-balls", type=int,
+                        help="balls per chunk with --workers (default: tt/workers.py DEFAULT_CHUNK_BALLS, 10); "
+                             "chunk c's launcher seed is derived from (--seed, c), or it replays serves "
+                             "[c K, (c + 1) K) of --serves")
+    parser.add_argument("--scheduler", help="with --workers: the Dask scheduler of a cluster (tcp://HOST:8786) "
+                                            "instead of worker processes on this machine")
+    parser.add_argument("--scheduler-timeout", type=float, default=10.0,
+                        help="give up reaching the scheduler, and waiting for its first worker, after S s")
     args = parser.parse_args(argv)
     if args.balls < 1:
         parser.error("--balls must be at least 1")
+    if args.workers is None and (args.chunk_balls is not None or args.scheduler):
+        parser.error("--chunk-balls and --scheduler need --workers N")
+    if args.workers is not None and args.workers < 1:
+        parser.error("--workers must be at least 1")
+    if args.chunk_balls is not None and args.chunk_balls < 1:
+        parser.error("--chunk-balls must be at least 1")
+    if args.workers is not None and args.chunk_balls is None:
+        args.chunk_balls = DEFAULT_CHUNK_BALLS
     if args.ball_source == "truth" and not args.inprocess:
         parser.error("--ball-source truth needs --inprocess (the multi-process stack always sees through vision)")
     if args.inprocess and args.mode == "realtime":
@@ -367,11 +556,26 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     interrupted = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
+    serves = None
+    if args.workers is not None and args.serves is not None:  # read here, sent to the chunks in slices
+        from sim_bridge.launcher import load_serve_file
+
+        try:
+            serves = [s.to_json() for s in load_serve_file(args.serves)]
+        except (OSError, ValueError) as exc:
+            print(f"tt bench: {exc}", file=sys.stderr)
+            return 2
+        if args.balls > len(serves):
+            print(f"tt bench: {args.serves} has {len(serves)} serves: replaying those", flush=True)
     try:
-        records, meta = run_inprocess(args) if args.inprocess else run_multiprocess(args, args.out)
+        if args.workers is not None:
+            records, meta = run_bench(args, serves, run_chunk, None if args.inprocess else stop_live_stacks)
+        else:
+            records, meta = run_inprocess(args) if args.inprocess else run_multiprocess(args, args.out)
     except (RuntimeError, ConnectionError) as exc:
         print(f"tt bench: {exc}", file=sys.stderr)
         return 1
+    meta.pop("timing_samples_ms", None)
     stroke = meta.pop("stroke")
     served = args.serves is not None
     meta.update({"command": "tt bench " + shlex.join(argv if argv is not None else sys.argv[1:]),
@@ -387,5 +591,7 @@ def main(argv: list[str] | None = None) -> int:
           f"95 % Wilson {100 * lo:.1f}-{100 * hi:.1f} %; outcomes {summary['outcomes']}")
     if served:
         print(f"replayed {args.serves}: {summary['returned']} of {summary['balls']} returned")
+    if args.workers is not None:
+        print(describe(meta))
     print(f"real-time factor {meta['real_time_factor']:.2f}; results in {args.out}/ (report.md, results.json)")
     return 0

@@ -11,6 +11,9 @@ COMMANDS = {
     "up": ("tt.up", "start the stack (router + services) on loopback, stream logs, Ctrl-C stops it"),
     "bench": ("tt.bench", "serve N balls to the stack and measure it (report.md, results.json, plots)"),
     "router": ("tt.router", "run the bus's Zenoh router (with credentials and access control if set)"),
+    "record": ("tt.record", "record keys of the bus to an MCAP file (--keys, --frames, --duration, --out)"),
+    "replay": ("tt.replay", "play an MCAP recording back onto the bus (--keys, --speed realtime|asap|lockstep)"),
+    "view": ("tt.view", "turn an MCAP recording into a Rerun .rrd: table, ball, racket, arm, plans (--spawn opens it)"),
     "topics": ("tt.topics", "list every key, its message, publisher, subscribers, rate (--json, --fields)"),
     "calibrate": ("tt.calibrate", "calibrate a real camera from checkerboard images "
                                                    "(OpenCV YAML); --export-sim writes the simulated ones"),

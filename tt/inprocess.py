@@ -73,6 +73,17 @@ class BallRecord:
 
 
 @dataclass
+class ChunkBallRecord(BallRecord):
+    """One ball of a chunked run (`tt bench --workers`, tt/workers.py): `ball_id` numbers the whole run;
+    the rest says which chunk's fresh stack served it, with which launcher seed, and under which id there,
+    so that a ball can be found and rerun alone."""
+
+    chunk: int = 0
+    chunk_seed: int = 0
+    chunk_ball_id: int = 0
+
+
+@dataclass
 class RunStats:
     ticks: int = 0
     frame_sets: int = 0
@@ -214,16 +225,25 @@ class InProcessStack:
             rec.goal_bounce_W = np.asarray(status.goal_bounce_xy_W).tolist()
             rec.goal_net_z = status.goal_net_z_W
 
+    def close(self) -> None:
+        """Free the GL contexts now, in the thread that made them (a Dask worker's garbage collector may
+        run elsewhere, where EGL refuses to make them current)."""
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        self.world.close()
+
     # ---- a run -------------------------------------------------------------------------------------------
     def run(self, balls: int, on_outcome: Callable[[Outcome], None] | None = None,
-            max_sim_s: float | None = None) -> list[BallRecord]:
-        """Serve until `balls` have an outcome (bad serves do not count); returns their records."""
+            max_sim_s: float | None = None, count_bad_serves: bool = False) -> list[BallRecord]:
+        """Serve until `balls` have an outcome (bad serves do not count, unless `count_bad_serves`: a slice
+        of a serve file is done when every serve in it has an outcome); returns their records."""
         started = time.perf_counter()
         limit_ns = None if max_sim_s is None else int(max_sim_s * 1e9)
         decided = 0
         while decided < balls and (limit_ns is None or self.world.time_ns < limit_ns):
             for outcome in self.tick():
-                if outcome.outcome != "bad_serve":
+                if count_bad_serves or outcome.outcome != "bad_serve":
                     decided += 1
                 if on_outcome is not None:
                     on_outcome(outcome)

@@ -113,6 +113,12 @@ def summarize(records: list[Any], meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def timing_summary(samples_ms: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    """Median and p99 of each core's time per call [ms]."""
+    return {name: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+            for name, v in samples_ms.items() if v}
+
+
 def _vision_summary(records: list[Any]) -> dict[str, Any]:
     errors = np.array([e for _, e in vision_errors(records)])
     observed = sum(len(r.observations) for r in records)
@@ -266,6 +272,12 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
              f"interval {100 * lo:.1f}-{100 * hi:.1f} % (the paper: 73 %)",
              f"- sim time {s.get('sim_time_s', 0):.1f} s in {s.get('wall_time_s', 0):.1f} s wall: real-time factor "
              f"{s.get('real_time_factor', 0):.2f}"]
+    if s.get("workers"):  # tt bench --workers: chunks of fresh stacks (tt/workers.py)
+        w = s["workers"]
+        lines.append(f"- {w['chunks']} chunks of up to {w['chunk_balls']} balls, each a fresh stack with launcher "
+                     f"seed `{w['chunk_seed']}` (seed {w['seed']}), {w['workers']} at a time on {w['engine']}; "
+                     f"{s.get('chunk_wall_s_sum', 0):.1f} s of chunk time in {s.get('wall_time_s', 0):.1f} s wall "
+                     f"({w['chunks_at_once']:.2f} chunks at once; engine start {w['engine_start_s']:.1f} s)")
     if s.get("cpu_s") and s.get("wall_time_s"):
         wall, cores = s["wall_time_s"], s.get("cores") or 1
         per = ", ".join(f"{name} {used:.0f} s ({100 * used / wall:.0f} %)" for name, used in s["cpu_s"].items())
@@ -292,6 +304,15 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
             lines.append(f"| {a:.2f}-{b:.2f} | {row['n']} | {1e3 * row['position_median_m']:.1f} | "
                          f"{1e3 * row['position_p95_m']:.1f} | {1e3 * row['time_median_s']:.1f} | "
                          f"{1e3 * row['time_p95_s']:.1f} |")
+    if s.get("chunks"):
+        lines += ["", "## Chunks", "",
+                  "| chunk | launcher seed | ball ids | serves | wall [s] | worker CPU [s] | sim [s] | worker |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for c in s["chunks"]:
+            ids = f"{c['first_ball_id']}-{c['first_ball_id'] + c['records'] - 1}"
+            serves = "-" if c["serves"] is None else f"{c['serves'][0]}-{c['serves'][1] - 1}"
+            lines.append(f"| {c['chunk']} | {c['seed']} | {ids} | {serves} | {c['wall_s']:.1f} | "
+                         f"{c.get('cpu_s', 0):.1f} | {c['sim_s'] or 0:.1f} | {c['worker']} |")
     for key in ("hop_latency_ms", "realtime", "lockstep", "timings_ms", "counters"):
         if s.get(key):
             title = key.replace("_", " ")

@@ -5,9 +5,10 @@ one's liveliness token, prefixes and streams their logs, and prints each referee
 return rate. Ctrl-C (or SIGTERM) stops all of them cleanly; if one of them dies, the others are stopped
 and `tt up` exits with a message naming it.
 
-It also records the first seconds of sim time (arm, ball, outcomes; tt/recording.py) and, once the
-stack has stopped, renders that recording into an mp4 from the spectator camera (`--record DIR`,
-`--record-seconds S`, `--no-record`).
+It also records the first seconds of sim time of every key but the camera frames, at full rate, to an
+MCAP file (tt/recording.py, the recorder of `tt record`), and prints per key what it recorded against what
+the publishers counted; once the stack has stopped, it renders that recording into an mp4 from the
+spectator camera (`--record DIR`, `--record-seconds S`, `--no-record`; Ctrl-C skips the video).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import argparse
 import importlib.util
 import math
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -29,8 +31,19 @@ from interfaces import graph, keys
 from runtime.config import load_config
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
 from runtime.service import make_logger
-from tt.recording import RECORDING_FILE, VIDEO_FILE, Recorder, RecordingConfig, load_recording, render_video
-from tt.recording import subscribe as subscribe_recorder
+from tt.record import metadata, run_mode_of, summary_line
+from tt.recording import (
+    RECORDING_FILE,
+    VIDEO_FILE,
+    KeyCheck,
+    Recorder,
+    RecordingConfig,
+    check_lines,
+    load_recording,
+    publisher_services,
+    render_video,
+    select_keys,
+)
 
 
 @dataclass(frozen=True)
@@ -149,16 +162,40 @@ def _interrupt(_signum: int, _frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def _render_recording(stack: Stack, recorder: Recorder, out_dir: Path, config: RecordingConfig) -> bool:
-    """After the stack has stopped: close the recording, say what it holds, render it. False on failure."""
+class UpRecording:
+    """`tt up`'s recording: subscribed before any service starts, so that it begins at sim time 0; ended
+    (counters queried, file closed) when its window is over or, at the latest, before the stack stops."""
+
+    def __init__(self, recorder: Recorder, key_exprs: list[str]) -> None:
+        self.recorder = recorder
+        self.key_exprs = key_exprs
+        self.services = sorted({s for k in key_exprs for s in publisher_services(k)})
+        self.checks: list[KeyCheck] | None = None  #: set once it has ended
+
+    def begin(self, session: Any) -> None:
+        self.recorder.attach(session, self.key_exprs)
+        self.recorder.mark_start(session, self.services)
+
+    def end(self, session: Any) -> None:
+        if self.checks is None:
+            self.recorder.mark_end(session, self.services)
+            try:
+                self.checks = self.recorder.close()
+            except OSError as exc:  # the file is broken; the stack is not
+                make_logger("tt up").error(str(exc))
+                self.checks = []
+
+
+def _render_recording(stack: Stack, up_recording: UpRecording, out_dir: Path, config: RecordingConfig) -> bool:
+    """After the stack has stopped: say what the recording holds, render it. False on failure."""
     from sim_bridge.world import WorldConfig
 
-    counters = recorder.close()
-    recording = load_recording(recorder.path)
-    span_s = (recording.t_arm_ns[-1] - recording.t_arm_ns[0]) / 1e9 if len(recording.t_arm_ns) else 0.0
-    stack.say("tt up", f"recording: {recorder.path} ({span_s:.1f} s of sim time: {len(recording.t_arm_ns)} arm "
-                       f"states, {len(recording.t_ball_ns)} ball states, {len(recording.outcomes)} outcomes; "
-                       f"{counters.get('malformed', 0)} malformed messages dropped)")
+    recorder = up_recording.recorder
+    checks = up_recording.checks if up_recording.checks is not None else recorder.close()
+    stack.say("tt up", f"recording: {summary_line(recorder)}; per key, recorded against published while recording:")
+    for line in check_lines(checks):
+        stack.say("tt up", line)
+    recording = load_recording(recorder.path, fps=config.fps)
     if not len(recording.t_arm_ns):
         stack.say("tt up", "no video: no arm state was recorded")
         return True
@@ -186,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, help="stop after this much sim time [s]")
     record = parser.add_mutually_exclusive_group()
     record.add_argument("--record", type=Path, default=Path("out/up"), metavar="DIR",
-                        help=f"write {RECORDING_FILE} and, after the stop, {VIDEO_FILE} here (default out/up)")
+                        help=f"write {RECORDING_FILE} (MCAP, every key but the camera frames) and, after the "
+                             f"stop, {VIDEO_FILE} here (default out/up)")
     record.add_argument("--no-record", action="store_true", help="neither record nor render a video")
     parser.add_argument("--record-seconds", type=_positive_seconds, default=20.0, metavar="S",
                         help="record the first S seconds of sim time (default 20)")
@@ -208,13 +246,17 @@ def main(argv: list[str] | None = None) -> int:
         sim_args += ["--duration", str(args.duration)]
     services_args = ["--run-mode", args.run_mode] if args.run_mode else []
     recording = None if args.no_record else RecordingConfig(duration_s=args.record_seconds)
-    recorder = None
+    up_recording = None
     if recording is not None:
+        key_exprs = select_keys()
+        command = "tt up " + shlex.join(sys.argv[1:] if argv is None else argv)
         try:
-            recorder = Recorder(args.record / RECORDING_FILE, recording,
-                                header={"config": str(args.config), "run_mode": args.run_mode or "from config"})
+            recorder = Recorder(args.record / RECORDING_FILE,
+                                metadata(args.config, run_mode_of(doc, args.run_mode), command, key_exprs),
+                                duration_s=recording.duration_s)
         except OSError as exc:
             parser.error(f"--record: cannot write {args.record / RECORDING_FILE}: {exc}")
+        up_recording = UpRecording(recorder, key_exprs)
     stack = Stack(args.config, {"sim_bridge": sim_args, "wam_driver": services_args, "vision": services_args,
                                 "planner": services_args})
     stopping = threading.Event()
@@ -225,7 +267,6 @@ def main(argv: list[str] | None = None) -> int:
 
     stack.start(graph.ROUTER, "tt.router")
     session = None
-    stop_recording = None
     code = 0
     try:
         deadline = time.monotonic() + up.ready_timeout_s
@@ -236,8 +277,8 @@ def main(argv: list[str] | None = None) -> int:
                 if time.monotonic() > deadline or stack.dead():
                     raise
                 time.sleep(0.2)
-        if recorder is not None:  # before any service starts: the recording begins at sim time 0
-            stop_recording = subscribe_recorder(session, recorder)
+        if up_recording is not None:  # before any service starts: the recording begins at sim time 0
+            up_recording.begin(session)
         results = {"returned": 0, "balls": 0}
 
         def on_outcome(sample: Any) -> None:
@@ -270,9 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         stack.say("tt up", "stack up: " + ", ".join(wanted) + (f" (not in this checkout: {', '.join(missing)})"
                                                              if missing else "") + "; Ctrl-C stops it")
         while not stopping.is_set():
-            if stop_recording is not None and recorder is not None and recorder.done:
-                stop_recording()
-                stop_recording = None
+            if up_recording is not None and up_recording.checks is None and up_recording.recorder.window_over.is_set():
+                up_recording.end(session)
                 stack.say("tt up", f"recorded the first {args.record_seconds:g} s of sim time")
             dead = stack.dead()
             if dead:
@@ -281,18 +321,19 @@ def main(argv: list[str] | None = None) -> int:
                     stack.say("tt up", "sim_bridge finished its run; stopping the stack")
                     break
                 raise RuntimeError(f"{name} exited with code {exit_code}; stopping the stack")
-            time.sleep(0.1)
+            recording_open = up_recording is not None and up_recording.checks is None
+            (up_recording.recorder.window_over if recording_open else stopping).wait(0.1)
     except (RuntimeError, ConnectionError) as exc:
         log.error(str(exc))
         code = 1
     finally:
-        if stop_recording is not None:
-            stop_recording()
+        if up_recording is not None and session is not None:
+            up_recording.end(session)  # while the services still answer their counters queries
         if session is not None:
             session.close()
         stack.stop_all()
         stack.say("tt up", "stopped")
-    if recorder is not None and recording is not None and not _render_recording(stack, recorder, args.record,
-                                                                                  recording):
+    if up_recording is not None and recording is not None and not _render_recording(stack, up_recording, args.record,
+                                                                                     recording):
         code = code or 1
     return code

@@ -1,5 +1,5 @@
 """`tt up` and the service lifecycle with real processes: ready, liveliness, clean stop, a dead service, the
-recording and its video."""
+MCAP recording (full rate, counted against the publisher) and its video."""
 
 from __future__ import annotations
 
@@ -12,6 +12,10 @@ import time
 from pathlib import Path
 
 import cv2
+from mcap.reader import make_reader
+
+from interfaces import keys
+from tt.recording import iter_recording
 
 from .bus_harness import REPO, Processes, free_port, is_alive, session, wait_alive, write_config
 
@@ -123,24 +127,34 @@ def test_tt_up_records_a_lockstep_run_and_renders_it_after_the_stop(tmp_path):
     port = free_port()
     cfg = write_config(tmp_path, port, LOCKSTEP_ALONE)
     out = tmp_path / "rec"
-    up = start_up(cfg, "--duration", "2.5", "--record", str(out), "--record-seconds", "2")
+    # sim_bridge runs on after the recording's 2 s, so that it still answers the counters query at its end
+    up = start_up(cfg, "--duration", "6", "--record", str(out), "--record-seconds", "2")
     try:
         text = up.communicate(timeout=90)[0]
         assert up.returncode == 0, text
         assert "sim_bridge finished its run" in text and "recorded the first 2 s of sim time" in text
-        recording = re.search(r"recording: (\S+) \((\d\.\d) s of sim time: (\d+) arm states, (\d+) ball states, "
-                              r"(\d+) outcomes; 0 malformed messages dropped\)", text)
+        recording = re.search(r"recording: (\S+): \d+ keys, \d+ messages, [\d.]+ MB, ([\d.]+) s of sim time", text)
         assert recording, text
-        assert Path(recording.group(1)) == out / "recording.jsonl"
-        # sim_bridge alone does not wait for subscribers: the first ticks may go out before the recorder's
-        # subscription has reached the router, so the recording can start a little after t = 0
-        recorded_s = float(recording.group(2))
-        assert 1.5 <= recorded_s <= 2.0
-        for count in (int(recording.group(3)), int(recording.group(4))):
-            # one in 8 of the 500 Hz states; alone, sim_bridge runs lockstep at several times real time, and
-            # the bus may drop a few of the recorder's samples (they are not lockstep participants)
-            assert 0.8 * 500 / 8 * recorded_s <= count <= 500 / 8 * recorded_s + 4
-        assert int(recording.group(5)) >= 1  # the ball served at 0.5 s was decided before 2 s
+        assert Path(recording.group(1)) == out / "recording.mcap", text
+        assert 2.0 <= float(recording.group(2)) <= 6.0, text
+        # at full rate, every state sim_bridge published while recording (it runs alone at several times real
+        # time, so it may be past 2 s when the recording ends)
+        counts = {}
+        for key in (keys.SIM_WAM_STATE, keys.SIM_BALL_TRUTH, keys.CLOCK):
+            m = re.search(rf"{re.escape(key)} +\w+ +(\d+) recorded, (\d+) published\n", text)
+            assert m and m.group(1) == m.group(2), (key, text)
+            counts[key] = int(m.group(1))
+            assert 1000 <= counts[key] <= 3000, text
+        outcomes = re.search(r"tt/sim/outcome +Outcome +(\d+) recorded, \1 published", text)
+        assert outcomes and int(outcomes.group(1)) >= 1, text  # the ball served at 0.5 s was decided by 2 s
+        assert "no message missing" in text, text
+        with (out / "recording.mcap").open("rb") as f:
+            summary = make_reader(f).get_summary()
+        by_topic = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+        assert by_topic[keys.SIM_WAM_STATE] == counts[keys.SIM_WAM_STATE]
+        states = [keys.decode(keys.SIM_WAM_STATE, m.data) for _, _, m in iter_recording(out / "recording.mcap",
+                                                                                          [keys.SIM_WAM_STATE])]
+        assert [s.seq for s in states] == list(range(len(states))), text  # from the first tick, none lost
         video = re.search(r"video: (\S+) \((\d+) frames, 30 fps, 640x480", text)
         assert video, text
         assert Path(video.group(1)) == out / "up.mp4"
