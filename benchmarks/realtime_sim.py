@@ -41,13 +41,14 @@ def main() -> None:
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="tt-rtf-"))
     cfg = tmp / "rtf.toml"
-    cfg.write_text(f'[bus]\nconnect = ["tcp/127.0.0.1:{port}"]\n[router]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+    cfg.write_text(f'[bus]\nconnect = ["tcp/127.0.0.1:{port}"]\nauth = "none"\n'  # one process alone, not security
+                   f'[router]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
                    f'[sim_bridge]\nmode = "realtime"\nrender = true\ncamera_width = {args.width}\n'
                    f'camera_height = {args.height}\nserve_period_s = 2.0\nwait_for = []\n')
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     router = subprocess.Popen([sys.executable, "-m", "tt.router", "--config", str(cfg)], cwd=REPO, env=env)
     time.sleep(1.0)
-    session = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+    session = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{port}",), auth="none"), "tt")
     clock: list[tuple[float, int]] = []
     frames: list[int] = []
     session.declare_subscriber(keys.CLOCK, lambda s: clock.append(

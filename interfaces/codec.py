@@ -52,7 +52,15 @@ def _tn(value: object) -> str:
 
 
 def _short(value: object) -> str:
-    text = repr(value)
+    """A short repr for error reasons; containers only by type and size (their repr may nest without end)."""
+    if isinstance(value, dict | list | tuple | set):
+        return f"a {_tn(value)} of {len(value)}"
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
+        return f"an integer of {value.bit_length()} bits"
+    try:
+        text = repr(value)
+    except Exception:  # a repr that fails is not worth an error of its own
+        text = f"<{type(value).__name__}>"
     return text if len(text) <= 40 else text[:37] + "..."
 
 
@@ -248,9 +256,12 @@ def _array(value: Any, shape: tuple[int, ...], path: str) -> np.ndarray:
     return arr
 
 
-def spec(kind: Kind, doc: str, **limits: Any) -> Any:
-    """Declare a message field: `x: np.ndarray = spec("array", "ball position", unit="m", shape=(3,))`."""
-    return dataclasses.field(repr=kind != "bytes", metadata={"spec": FieldSpec(kind, doc, **limits)})
+def spec(kind: Kind, doc: str, *, default: Any = dataclasses.MISSING, **limits: Any) -> Any:
+    """Declare a message field: `x: np.ndarray = spec("array", "ball position", unit="m", shape=(3,))`.
+
+    `default` (immutable values only) lets Python code build the message without the field; on the wire
+    every field is still required."""
+    return dataclasses.field(default=default, repr=kind != "bytes", metadata={"spec": FieldSpec(kind, doc, **limits)})
 
 
 class Struct:
@@ -336,7 +347,17 @@ _MISSING = object()
 
 
 def decode_as(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
-    """Decode and validate a payload of a known message type; any problem raises DecodeError."""
+    """Decode and validate a payload of a known message type; any problem raises DecodeError, and nothing else
+    (deep nesting, huge integers, wrong types, NaN, truncated msgpack: tests/unit/test_codec_fuzz.py)."""
+    try:
+        return _decode_as(cls, payload)
+    except DecodeError:
+        raise
+    except Exception as e:  # noqa: BLE001 -- untrusted input: whatever breaks (a RecursionError, ...) is a bad payload
+        raise DecodeError(f"{cls.TYPE}: payload: not a valid {cls.TYPE} ({type(e).__name__})") from None
+
+
+def _decode_as(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
     name = cls.TYPE
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise DecodeError(f"{name}: payload: expected bytes, got {_tn(payload)}")

@@ -74,7 +74,7 @@ def _links(*entries: str | Link) -> tuple[Link, ...]:
 SIM_BRIDGE = Participant(
     "sim_bridge", "sim_bridge", "the MuJoCo world: arm, ball, launcher, referee, rendered cameras",
     publishes=_links(keys.CLOCK, keys.SIM_CAMERA_FRAME, keys.SIM_CAMERA_CALIBRATION, keys.SIM_BALL_TRUTH,
-                     keys.SIM_OUTCOME, keys.SIM_WAM_STATE,
+                     keys.SIM_OUTCOME, keys.SIM_WAM_STATE, keys.SIM_STATUS,
                      Link(keys.SIM_LOCKSTEP_TICK, run_modes=("lockstep",))),
     subscribes=_links(keys.SIM_WAM_TORQUE, keys.PLANNER_STATUS, keys.SIM_SERVE),
     profiles=("sim",))
@@ -92,7 +92,8 @@ VISION = Participant(
 PLANNER = Participant(
     "planner", "services.planner", "the paper's model: estimator, stages, hitting point, goal, IK, quintics",
     publishes=_links(keys.PLANNER_TRAJECTORY, keys.PLANNER_STATUS),
-    subscribes=_links(keys.VISION_BALL, keys.WAM_STATE, Link(keys.CLOCK, run_modes=("realtime",))),
+    subscribes=_links(keys.VISION_BALL, keys.WAM_STATE, Link(keys.CLOCK, run_modes=("realtime",)),
+                      Link(keys.SIM_STATUS, profiles=("sim",), run_modes=("lockstep",))),
     lockstep_participant=True)
 
 #: The services in start order (`tt up` starts them in this order, after the router).
@@ -103,7 +104,8 @@ OPERATOR = Participant(
     "tt", "tt.cli", "the operator's tools: tt up, tt bench, recordings, scripts",
     publishes=_links(Link(keys.SIM_SERVE, profiles=("sim",))),
     subscribes=_links(*(Link(k, profiles=("sim",)) for k in (keys.SIM_OUTCOME, keys.SIM_BALL_TRUTH, keys.SIM_WAM_STATE,
-                                                              keys.SIM_WAM_TORQUE, keys.SIM_CAMERA_FRAME)),
+                                                              keys.SIM_WAM_TORQUE, keys.SIM_CAMERA_FRAME,
+                                                              keys.SIM_STATUS)),
                       keys.VISION_BALL, keys.PLANNER_STATUS, keys.WAM_STATE))
 #: Subscriptions that nobody publishes in a profile, and what that means (tests/unit/test_graph_nodes.py holds
 #: every other subscription to a publisher).

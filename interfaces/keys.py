@@ -23,6 +23,7 @@ from interfaces.messages import (
     PlannerStatus,
     ServeCommand,
     ServiceCounters,
+    SimStatus,
     WamState,
     WamStatus,
 )
@@ -36,6 +37,7 @@ SIM_SERVE = "tt/sim/serve"
 SIM_WAM_STATE = "tt/sim/wam/state"
 SIM_WAM_TORQUE = "tt/sim/wam/torque"
 SIM_LOCKSTEP_TICK = "tt/sim/lockstep/tick"
+SIM_STATUS = "tt/sim/status"
 VISION_BALL = "tt/vision/ball"
 PLANNER_STATUS = "tt/planner/status"
 PLANNER_TRAJECTORY = "tt/planner/trajectory"
@@ -79,6 +81,8 @@ TOPICS: tuple[Topic, ...] = (
           "lockstep only: the trajectory the driver must hold before it answers the tick of the same seq"),
     Topic(SIM_WAM_TORQUE, JointTorque, 500.0,
           "torque command for the simulated arm, one answer per ArmState tick"),
+    Topic(SIM_STATUS, SimStatus, 1.0,
+          "sim_bridge's status: the services it is missing and its counters, at 1 Hz and on every change"),
     Topic(VISION_BALL, BallObservation, 60.0,
           "triangulated ball or 'not seen', one per frame set"),
     Topic(PLANNER_STATUS, PlannerStatus, 60.0,

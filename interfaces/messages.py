@@ -28,7 +28,9 @@ not get over), out (crossed, first bounce off the table or none), own_side (firs
 the robot's court), double_hit (touched twice before the next bounce), hit_arm (touched the arm before
 the racket), volley (hit before it bounced on the robot's court), bad_serve (the launcher's fault)."""
 STAGES = ("awaiting", "preparation", "hitting", "finishing")
-WAM_STATES = ("idle", "active", "holding", "fault")
+WAM_STATES = ("idle", "active", "holding", "braked", "fault")
+"""Driver states: idle (no arm state yet), active (tracking a trajectory), holding (no trajectory covers now),
+braked (no torque, the brakes hold the arm: a required service is missing, or a new epoch began), fault."""
 SERVE_MODES = ("launcher", "state")
 MAX_SEGMENTS = 16
 MAX_SEGMENT_S = 600.0
@@ -127,6 +129,9 @@ class ArmState(Message):
     q: np.ndarray = joints("joint angles", "rad")
     qd: np.ndarray = joints("joint velocities", "rad/s")
     tau_applied: np.ndarray = joints("joint torques applied over the step that ended at stamp_ns", "N m")
+    epoch: int = spec("int", "id of the world the state comes from: it changes when the world restarts (sim_bridge "
+                             "sets it once at start, from the wall-clock start time in ns), so that a clock that "
+                             "starts again at 0 is a new epoch and not time going backwards", default=0)
 
 
 @schema
@@ -320,8 +325,28 @@ class WamStatus(Message):
     stamp_ns: int = stamp("time of the status")
     state: str = spec("str", "driver lifecycle state", choices=WAM_STATES)
     reason: str = spec("str", "why the driver is in this state (the fault, for a fault)", max_len=256)
-    counters: dict[str, int] = spec("map", "counter name -> count since start (decode errors, watchdog "
-                                           "trips, clamps, ...)", item="int", max_len=64)
+    counters: dict[str, int] = spec("map", "counter name -> count since start: ticks, refusals by kind "
+                                           "(refused_*), dropped trajectories, brakes and peer losses, "
+                                           "epochs, faults by kind, clamps, and <key>_decode_errors of the "
+                                           "driver's subscriptions", item="int", max_len=64)
+
+    MAX_BYTES = 8192
+
+
+@schema
+class SimStatus(Message):
+    """sim_bridge's view of the stack it steps: which services of its profile it is missing (their
+    liveliness token is gone, or they did not answer in lockstep) and what it did about it."""
+
+    stamp_ns: int = stamp("sim time of the status")
+    epoch: int = spec("int", "the world's epoch, as in its ArmStates (a restarted sim_bridge starts a new one)")
+    missing: dict[str, int] = spec("map", "service -> sim time since which it is missing (no liveliness token, "
+                                          "or silent past sim_bridge.answer_timeout_s); empty when none is",
+                                   unit="ns", item="int", max_len=16)
+    reason: str = spec("str", "what is missing and what sim_bridge does about it, for logs", max_len=256)
+    counters: dict[str, int] = spec("map", "counter name -> count since start (participants lost and back, "
+                                           "answer timeouts, ticks braked without a driver, frame sets not "
+                                           "waited for)", item="int", max_len=64)
 
     MAX_BYTES = 8192
 
@@ -342,4 +367,5 @@ class ServiceCounters(Message):
 MESSAGES: tuple[type[Message], ...] = (
     Clock, CameraFrame, CameraCalibration, ArmState, JointTorque, BallTruth, Outcome, ServeCommand,
     BallObservation, PlannerStatus, JointTrajectory, WamState, WamStatus, LockstepTick, ServiceCounters,
+    SimStatus,
 )

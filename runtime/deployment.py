@@ -21,7 +21,8 @@ class ConfigError(ValueError):
     """A deployment file that cannot be used; the message names the file and what is wrong."""
 
 
-def load_deployment(path: str | Path = DEFAULT_CONFIG) -> dict[str, Any]:
+def load_deployment(path: str | Path = DEFAULT_CONFIG, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The file's tables; a file with `extends = "BASE"` is BASE's tables overlaid with its own (`overlay`)."""
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text())
@@ -29,6 +30,10 @@ def load_deployment(path: str | Path = DEFAULT_CONFIG) -> dict[str, Any]:
         raise ConfigError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except (OSError, UnicodeDecodeError) as exc:  # a folder, no permission, not text
+        raise ConfigError(f"{path}: cannot read the config file: {exc}") from None
+    if "extends" in doc:
+        doc = _extend(path, doc, _seen)
     unknown = sorted(set(doc) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{path}: unknown table(s) {unknown}; known: {list(SECTIONS)}")
@@ -36,13 +41,49 @@ def load_deployment(path: str | Path = DEFAULT_CONFIG) -> dict[str, Any]:
     return doc
 
 
+def _extend(path: Path, doc: dict[str, Any], seen: tuple[Path, ...]) -> dict[str, Any]:
+    """`extends = "BASE"` (relative to this file, or absolute): BASE loaded (it may extend another), then this
+    file's tables overlaid on it, so a deployment such as configs/compose/sim.toml states only what differs."""
+    base = doc.pop("extends")
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: extends: expected the path of a base deployment file, got {base!r}")
+    base_path = Path(base) if Path(base).is_absolute() else path.parent / base
+    if base_path.resolve() in (*seen, path.resolve()):
+        raise ConfigError(f"{path}: extends: {base!r} makes a cycle of deployment files")
+    if not base_path.is_file():
+        raise ConfigError(f"{path}: extends: base deployment file {base_path} not found")
+    merged = load_deployment(base_path, (*seen, path.resolve()))
+    merged.pop("_path")
+    credentials = merged.get("bus", {}).get("credentials") if isinstance(merged.get("bus"), dict) else None
+    if isinstance(credentials, str) and credentials and not Path(credentials).is_absolute():
+        merged["bus"]["credentials"] = str(base_path.parent / credentials)  # relative to the file that says it
+    return overlay(merged, doc)
+
+
+def overlay(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """`top` over `base`: tables merge key by key, recursively; any other value of `top` (arrays included)
+    replaces base's. So an overlay that sets `listen = []` removes the base's listeners."""
+    merged = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            merged[key] = overlay(base[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
 def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
     return dict(doc.get(name, {}))
 
 
 def bus_config(doc: dict[str, Any]) -> BusConfig:
+    """The [bus] table; a relative `credentials` directory is relative to the deployment file."""
+    table = section(doc, "bus")
+    credentials = table.get("credentials")
+    if isinstance(credentials, str) and credentials and not Path(credentials).is_absolute():
+        table["credentials"] = str(Path(doc["_path"]).parent / credentials)
     try:
-        return BusConfig.from_toml(section(doc, "bus"))
+        return BusConfig.from_toml(table)
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"{doc['_path']}: {exc}") from exc
 

@@ -64,6 +64,12 @@ class FrameBarrier(Generic[Item]):
         """The planner answered frame set `frame_seq`; `trajectory_seq` is the newest trajectory it had sent."""
         self._answers.append((frame_seq, trajectory_seq))
 
+    def forget_trajectories(self) -> None:
+        """A restarted planner numbers its trajectories anew: none it acknowledged before is required now,
+        and answers it gave but that were not taken in yet are dropped."""
+        self._answers.clear()
+        self.required_trajectory_seq = None
+
     def settle(self, up_to_frame_seq: int) -> int | None:
         """Take in the answers to frame sets <= up_to_frame_seq; returns `required_trajectory_seq`."""
         while self._answers and self._answers[0][0] <= up_to_frame_seq:

@@ -23,10 +23,11 @@ from typing import Any
 import zenoh
 
 from interfaces.codec import DecodeError, Message, encode
-from interfaces.keys import admin_counters_key, alive_key, decode
+from interfaces.keys import ALIVE, admin_counters_key, alive_key, decode
 from interfaces.messages import ServiceCounters
 from runtime.bus import open_session
 from runtime.bus_config import BusConfig
+from runtime.credentials import CredentialsError
 
 
 class _KeyValueFormatter(logging.Formatter):
@@ -48,6 +49,11 @@ def make_logger(service: str, level: int = logging.INFO) -> logging.Logger:
         log.propagate = False
     log.setLevel(level)
     return log
+
+
+#: `Service.warning_limited`: lines of one kind that may go out at once, and how many a second after that.
+LOG_BURST = 5
+LOG_PER_S = 2.0
 
 
 def counter_name(key: str, what: str) -> str:
@@ -81,6 +87,51 @@ class Publisher:
         return bool(self._pub.matching_status.matching)
 
 
+class LivelinessWatch:
+    """Which services hold their liveliness token, from a liveliness subscriber (pushed, with history): a
+    token appears when its service is ready and goes within milliseconds of its process's end (kill -9
+    included). Asking with a liveliness get instead came back empty now and then on a loaded machine, and
+    then a service that was there looked gone. `changed` is set on every change."""
+
+    def __init__(self, session: Any, service: Service | None = None) -> None:
+        self._present: set[str] = set()
+        self._lock = threading.Lock()
+        self.changed = threading.Event()
+        self._subscriber: Any = None
+        declare = getattr(session.liveliness(), "declare_subscriber", None)
+        self.watching = declare is not None
+        if not self.watching:  # a session that cannot watch tokens (a test's recording session): say so
+            if service is not None:
+                service.warning("cannot watch liveliness tokens on this session: every service taken as present")
+            return
+        self._subscriber = declare(ALIVE, self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._present.discard(name)
+            else:
+                self._present.add(name)
+        self.changed.set()
+
+    def alive(self, name: str) -> bool:
+        if not self.watching:
+            return True
+        with self._lock:
+            return name in self._present
+
+    def present(self) -> set[str]:
+        with self._lock:
+            return set(self._present)
+
+    def close(self) -> None:
+        if self._subscriber is not None:
+            with contextlib.suppress(zenoh.ZError):  # already gone with the session
+                self._subscriber.undeclare()
+            self._subscriber = None
+
+
 class Service:
     """One process on the bus."""
 
@@ -92,11 +143,13 @@ class Service:
         self.stopping = threading.Event()
         self._counters: Counter[str] = Counter()
         self._lock = threading.Lock()
+        self._log_buckets: dict[str, tuple[float, float, int]] = {}  # warning_limited: kind -> (tokens, t, suppressed)
         self._declared: list[Any] = []
         self._publishers: list[Publisher] = []
-        self.session = open_session(bus) if session is None else session
+        self.session = open_session(bus, name) if session is None else session
         self._declared.append(self.session.declare_queryable(admin_counters_key(name), self._on_counters_query))
         self._token: zenoh.LivelinessToken | None = None
+        self._watch: LivelinessWatch | None = None
 
     # ---- lifecycle -------------------------------------------------------------------------------------
     def ready(self, **fields: Any) -> None:
@@ -121,6 +174,8 @@ class Service:
             with contextlib.suppress(zenoh.ZError):  # already gone with a closing session
                 entity.undeclare()
         self._declared.clear()
+        if self._watch is not None:
+            self._watch.close()
         self.session.close()
         self.info("stopped", **self.counters())
 
@@ -143,8 +198,7 @@ class Service:
                 msg = decode(sample_key, sample.payload.to_bytes())
             except DecodeError as exc:
                 self.count(count_bad)
-                self.log.warning("dropped a malformed message", extra={"fields": {"key": sample_key,
-                                                                                   "reason": exc.reason}})
+                self.warning_limited(count_bad, "dropped a malformed message", key=sample_key, reason=exc.reason)
                 return
             self.count(count_in)
             try:
@@ -172,10 +226,11 @@ class Service:
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
     # ---- counters and logs -----------------------------------------------------------------------------
-    def is_alive(self, service: str, timeout_s: float = 1.0) -> bool:
-        """Whether `service` holds its liveliness token tt/alive/<service>."""
-        replies = self.session.liveliness().get(alive_key(service), timeout=timeout_s)
-        return any(r.ok is not None for r in replies)
+    def is_alive(self, service: str) -> bool:
+        """Whether `service` holds its liveliness token tt/alive/<service> (the service's LivelinessWatch)."""
+        if self._watch is None:
+            self._watch = LivelinessWatch(self.session, self)
+        return self._watch.alive(service)
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -199,6 +254,21 @@ class Service:
         self.log.info(message, extra={"fields": fields})
 
     def warning(self, message: str, **fields: Any) -> None:
+        self.log.warning(message, extra={"fields": fields})
+
+    def warning_limited(self, kind: str, message: str, **fields: Any) -> None:
+        """A warning that may come once per bad message (a flood of them): at most LOG_BURST lines, then
+        LOG_PER_S a second, per `kind`; the next line that goes out says how many were suppressed."""
+        now = time.monotonic()
+        with self._lock:
+            tokens, last, suppressed = self._log_buckets.get(kind, (float(LOG_BURST), now, 0))
+            tokens = min(float(LOG_BURST), tokens + (now - last) * LOG_PER_S)
+            if tokens < 1.0:
+                self._log_buckets[kind] = (tokens, now, suppressed + 1)
+                return
+            self._log_buckets[kind] = (tokens - 1.0, now, 0)
+        if suppressed:
+            fields = {**fields, "suppressed": suppressed}
         self.log.warning(message, extra={"fields": fields})
 
 
@@ -270,7 +340,11 @@ def run_node(name: str, description: str, argv: list[str] | None,
         refusal = set_thread_priority(priority)
         log.log(logging.WARNING if refusal else logging.INFO, f"realtime priority {priority}: "
                 + (f"refused ({refusal}); running on the normal scheduler" if refusal else "on"))
-    service = Service(service_name, bus)
+    try:
+        service = Service(service_name, bus)
+    except (CredentialsError, ConnectionError) as exc:
+        print(f"{service_name}: {exc}", file=sys.stderr)
+        return 2
     service.install_signal_handlers()
     try:
         make_node(config, service, lockstep).run()

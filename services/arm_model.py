@@ -16,6 +16,7 @@ once, for the planner's racket-table check).
 
 from __future__ import annotations
 
+import functools
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,11 +98,43 @@ def _torque_limits(root: ET.Element) -> np.ndarray:
     return tau_max
 
 
+class ModelFileError(ValueError):
+    """An arm model file that is missing or cannot be read as the arm; the message names the file."""
+
+
 def load_arm_model(path: str | Path = DEFAULT_WAM_MJCF) -> ArmModel:
-    """Build the arm model from `wam7.xml` (or another MJCF with the same names)."""
+    """Build the arm model from `wam7.xml` (or another MJCF with the same names). Errors name the file:
+    FileNotFoundError when it is missing, ModelFileError when it is unreadable or not the arm."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"arm model file not found: {path}")
+    try:
+        return _load_arm_model(path)
+    except ModelFileError:
+        raise
+    except (OSError, ET.ParseError, ValueError, RuntimeError, IndexError, KeyError) as exc:
+        raise ModelFileError(f"{path}: not a usable arm model (MJCF): {str(exc).strip() or type(exc).__name__}") \
+            from exc
+
+
+@functools.lru_cache(maxsize=8)
+def _checked(path: str, _mtime_ns: int, _size: int) -> None:
+    load_arm_model(path)
+
+
+def check_arm_model_file(path: str | Path) -> None:
+    """Load the arm model once per file version, for a config's validation: ValueError naming the file."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        raise ModelFileError(f"arm model file not found: {path}") from None
+    if not path.is_file():
+        raise ModelFileError(f"arm model file not found: {path} (not a file)")
+    _checked(str(path), st.st_mtime_ns, st.st_size)
+
+
+def _load_arm_model(path: Path) -> ArmModel:
     root = ET.parse(path).getroot()
     model = pin.buildModelFromMJCF(str(path))
     names = tuple(model.names[1:])

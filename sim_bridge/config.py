@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from interfaces.graph import LOCKSTEP_PARTICIPANTS, RUN_MODES
-from runtime.config import load_config
+from runtime.config import Range, check_ranges, load_config
 
 if TYPE_CHECKING:
     from sim_bridge.world import WorldConfig
@@ -39,10 +39,21 @@ class SimBridgeConfig:
     #: realtime has by nature). With 1 the driver computes tick k while the world steps it, instead of the
     #: world waiting for every answer: the run is faster and matches realtime's timing.
     torque_delay_ticks: int = 1
+    #: Non-empty: also expose the arm as simulated WAM pucks on a CAN bus over a private Unix socket in this
+    #: directory (created 0700; sim_bridge/pucks.py), for the driver's barrett backend (configs/hil.toml).
+    pucks_dir: str = ""
+    scene_path: str = ""  #: the world's MJCF ("": sim_bridge/models/barrett_wam/scene.xml, which includes wam7.xml)
 
     def __post_init__(self) -> None:
         if self.mode not in RUN_MODES:
             raise ValueError(f"sim_bridge.mode: {self.mode!r} is not one of {RUN_MODES}")
+        # Ranges (runtime/config.py): every number finite and sane, or a run that nothing bounds starts.
+        check_ranges(self, "sim_bridge", seed=Range(ge=0, lt=2**63), camera_width=Range(ge=16, le=4096),
+                     camera_height=Range(ge=16, le=4096), serve_period_s=Range(ge=0.1, le=3600.0, zero_ok=True),
+                     first_serve_s=Range(ge=0.0, le=3600.0), balls=Range(ge=0, le=1_000_000),
+                     duration_s=Range(ge=0.0, le=1e7), decision_latency_ms=Range(ge=0.0, le=1000.0),
+                     answer_timeout_s=Range(gt=0.0, le=3600.0), startup_timeout_s=Range(gt=0.0, le=3600.0),
+                     torque_delay_ticks=Range(ge=0, le=10))
         bad = [p for p in self.wait_for if p not in LOCKSTEP_PARTICIPANTS]
         if bad:
             raise ValueError(f"sim_bridge.wait_for: {bad} are not lockstep participants {LOCKSTEP_PARTICIPANTS}")
@@ -55,6 +66,19 @@ class SimBridgeConfig:
             raise ValueError("sim_bridge.answer_timeout_s must be positive and balls not negative")
         if self.serves_file and not Path(self.serves_file).is_file():
             raise ValueError(f"sim_bridge.serves_file: {self.serves_file} does not exist")
+        if self.serves_file:  # every record checked before anything starts (the node reads it again)
+            from sim_bridge.launcher import load_serve_file
+
+            try:
+                load_serve_file(self.serves_file)
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"sim_bridge.serves_file: {exc}") from exc
+        from sim_bridge.world import DEFAULT_SCENE, check_scene_file
+
+        try:  # a missing or corrupt scene.xml (or the wam7.xml it includes) stops the process here
+            check_scene_file(self.scene_path or DEFAULT_SCENE)
+        except ValueError as exc:
+            raise ValueError(f"sim_bridge.scene_path: {exc}") from exc
         from sim_bridge.launcher import PROTOCOLS
 
         if self.serve_protocol not in PROTOCOLS:
@@ -70,7 +94,8 @@ class SimBridgeConfig:
         from sim_bridge.launcher import LauncherConfig
         from sim_bridge.world import CameraConfig, WorldConfig
 
-        return WorldConfig(render=self.render, defer_rendering=True, magnus=self.magnus,
+        scene = {"scene_path": Path(self.scene_path)} if self.scene_path else {}
+        return WorldConfig(**scene, render=self.render, defer_rendering=True, magnus=self.magnus,
                            cameras=CameraConfig(width=self.camera_width, height=self.camera_height),
                            launcher=LauncherConfig(protocol=self.serve_protocol))
 

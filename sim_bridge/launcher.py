@@ -42,6 +42,14 @@ FLY_PAST_TARGET_S = 0.01
 #: plane_pass first flies this long after the bounce [s] and the full 1.5 s only if the ball is not past
 #: the plane by then: the answer is the same (the integration does not depend on where it stops).
 PLANE_PASS_FIRST_S = 0.6
+#: The hall a served ball must start in, W [m]: the ITTF's minimum playing space (14 m long, 7 m wide,
+#: 5 m high above the floor) around the table, centred on it. A serve outside it is no serve of this world.
+HALL_X, HALL_Y, HALL_Z = (-3.5, 3.5), (-7.0, 7.0), (FLOOR_Z, FLOOR_Z + 5.0)
+#: Fastest serve accepted [m/s]: above the fastest smashes measured (~30 m/s); a faster ball is an error in
+#: its file, and MuJoCo would integrate it into nonsense.
+MAX_SERVE_SPEED = 40.0
+#: Fastest spin accepted [rad/s]: above the ~150 rev/s of the hardest-spun balls.
+MAX_SERVE_SPIN = 1000.0
 
 
 @dataclass(frozen=True)
@@ -106,7 +114,10 @@ class Launcher:
                  magnus: bool = False) -> None:
         self.config = config
         self._rng = rng
-        spec = mujoco.MjSpec.from_file(str(scene_path))
+        try:
+            spec = mujoco.MjSpec.from_file(str(scene_path))
+        except ValueError as exc:  # MuJoCo's parse error: say which file
+            raise ValueError(f"{scene_path}: not a usable scene (MJCF): {str(exc).strip()}") from exc
         # Free flight only (drag, Magnus): the arm plays no part before the first bounce, and without
         # contacts a poor first guess (through the net or onto the launcher's side) stays smooth. Bodies and
         # geoms the ball cannot touch go too: they do not change its flight, and each rollout step is
@@ -128,22 +139,33 @@ class Launcher:
             set_ball_aerodynamics(model, magnus)
         self._data = mujoco.MjData(self._model)
         self._table_data = mujoco.MjData(self._table_model)
-        self.rejected = 0  #: draws rejected so far by the protocol
+        self.rejected = 0  #: draws rejected so far by the protocol (failed solves included)
+        self.solve_failures = 0  #: draws redrawn because no launch reaches their target (LaunchSolveError)
 
     def draw(self) -> tuple[BallState, Aim]:
-        """One serve of the protocol: draw a target, solve the launch, return the initial state."""
+        """One serve of the protocol: draw a target, solve the launch, return the initial state.
+
+        A target whose launch cannot be solved (a bounce just behind the net at a height the flight cannot
+        make, for one) is drawn again from the same generator, like a draw the protocol rejects: the stream
+        stays seeded and reproducible, and a seed never stops the world. `solve_failures` counts them."""
         c = self.config
         for rejected in range(c.max_draws):
             target = (self._rng.uniform(*c.bounce_x), self._rng.uniform(*c.bounce_y))
             h_net = self._rng.uniform(*c.net_height)
-            state, aim = self.solve(target, h_net)
+            try:
+                state, aim = self.solve(target, h_net)
+            except LaunchSolveError:
+                self.solve_failures += 1
+                self.rejected += 1
+                continue
             pass_xz = self.plane_pass(state, aim.flight_time)
             if c.protocol == "whole_court" or (pass_xz is not None and c.pass_x[0] <= pass_xz[0] <= c.pass_x[1]
                                               and pass_xz[1] >= c.pass_z_min):
                 return state, dataclasses.replace(aim, pass_xz=pass_xz, rejected_before=rejected)
             self.rejected += 1
         raise LaunchSolveError(f"{c.max_draws} draws in a row do not pass the plane y = {c.pass_plane_y} m in "
-                               f"x {c.pass_x}, z >= {c.pass_z_min} m: the launcher protocol cannot be met")
+                               f"x {c.pass_x}, z >= {c.pass_z_min} m or cannot be solved: the launcher "
+                               "protocol cannot be met")
 
     def plane_pass(self, state: BallState, flight_time: float) -> tuple[float, float] | None:
         """Where (x, z) [m] the ball, flown on with the table after its first bounce, crosses the virtual plane.
@@ -302,6 +324,28 @@ def _vector(record: dict, key: str, where: str) -> tuple[float, float, float]:
     return (out[0], out[1], out[2])
 
 
+def check_serve(state: BallState, where: str) -> None:
+    """Refuse a serve nothing can be run on, with `where` and the field in the message: a value that is not
+    finite, a start outside the hall (HALL_X/Y/Z) or inside the table, net or floor, a speed above
+    MAX_SERVE_SPEED, a spin above MAX_SERVE_SPIN. Every serve file record and launcher state passes here."""
+    for key, value in (("p_WB", state.p_WB), ("v_WB", state.v_WB), ("w_WB", state.w_WB)):
+        if len(value) != 3 or not all(isinstance(x, int | float) and math.isfinite(x) for x in value):
+            raise ValueError(f"{where}: field '{key}' must be 3 finite numbers, got {value!r}")
+    _check_start(state.p_WB, where)
+    for axis, x, (lo, hi) in zip("xyz", state.p_WB, (HALL_X, HALL_Y, HALL_Z), strict=True):
+        if not lo <= x <= hi:
+            raise ValueError(f"{where}: field 'p_WB' {list(state.p_WB)} m is outside the hall ({axis} must lie in "
+                             f"[{lo:g}, {hi:g}] m)")
+    speed = math.hypot(*state.v_WB)
+    if speed > MAX_SERVE_SPEED:
+        raise ValueError(f"{where}: field 'v_WB' {list(state.v_WB)}: speed {speed:.4g} m/s is above the "
+                         f"{MAX_SERVE_SPEED:g} m/s a serve may have")
+    spin = math.hypot(*state.w_WB)
+    if spin > MAX_SERVE_SPIN:
+        raise ValueError(f"{where}: field 'w_WB' {list(state.w_WB)}: spin {spin:.4g} rad/s is above the "
+                         f"{MAX_SERVE_SPIN:g} rad/s a serve may have")
+
+
 def _check_start(p: tuple[float, float, float], where: str) -> None:
     """Refuse a start inside the table, the net or the floor (the ball's sphere may not overlap them)."""
     x, y, z = p
@@ -322,11 +366,22 @@ def load_serve_file(path: str | Path) -> list[BallState]:
     """
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())  # NaN and Infinity parse as floats; _vector names the record
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON: {exc}") from exc
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{path}: serve file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the serve file: {exc}") from None
+    if not text.strip():
+        raise ValueError(f"{path}: the serve file is empty (docs/serves.md gives the format)")
+    try:
+        doc = json.loads(text)  # NaN and Infinity parse as floats; check_serve names the record
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: not valid JSON: {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != "tt-serves" or doc.get("version") != 1:
-        raise ValueError(f"{path}: expected a map with format 'tt-serves' and version 1")
+        raise ValueError(f"{path}: expected a map with format 'tt-serves' and version 1 (docs/serves.md)")
+    unknown = sorted(set(doc) - {"format", "version", "serves"})
+    if unknown:
+        raise ValueError(f"{path}: unknown field(s) {unknown}; known: format, version, serves")
     records = doc.get("serves")
     if not isinstance(records, list) or not records:
         raise ValueError(f"{path}: 'serves' must be a non-empty list")
@@ -335,11 +390,15 @@ def load_serve_file(path: str | Path) -> list[BallState]:
         where = f"{path}: serves[{i}]"
         if not isinstance(record, dict):
             raise ValueError(f"{where}: must be a map, got {type(record).__name__}")
+        unknown = sorted(set(record) - {"p_WB", "v_WB", "w_WB"})
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; known: p_WB, v_WB, w_WB")
         p = _vector(record, "p_WB", where)
         v = _vector(record, "v_WB", where)
         w = _vector(record, "w_WB", where) if "w_WB" in record else (0.0, 0.0, 0.0)
-        _check_start(p, where)
-        states.append(BallState(p, v, w))
+        state = BallState(p, v, w)
+        check_serve(state, where)
+        states.append(state)
     return states
 
 

@@ -19,6 +19,16 @@ publishing tick k the bridge waits until the planner has answered (PlannerStatus
 set due at t_k, and publishes beside tick k's ArmState a LockstepTick naming the latest trajectory seq
 those answers name; the driver answers tick k only once it holds that trajectory. Zenoh orders messages
 per publisher only, so every wait names the sequence number it waits for.
+
+Faults (docs/architecture.md, "Faults"): the bridge watches the liveliness tokens of the other services of
+its profile. A lockstep participant whose token goes is not waited for from that moment; one that is alive
+but does not answer within answer_timeout_s is named (the driver; for a frame set, the planner, or vision
+when the planner is there and has nothing to answer) and then not waited for either. Without the driver
+the world brakes the arm itself (tau = None, as a WAM's pucks do without their controller) and steps on;
+without the planner or vision it steps on without their answers. A participant counts again once it
+answers (a restarted process, or a silent one that wakes up), from its first answer on. Who is missing and
+what was done goes out as a SimStatus on tt/sim/status at 1 Hz of sim time and on every change, and once
+in the log.
 """
 
 from __future__ import annotations
@@ -29,19 +39,21 @@ import os
 import queue
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import zenoh
 
-from interfaces import keys
+from interfaces import graph, keys
 from interfaces.messages import (
     Clock,
     JointTorque,
     LockstepTick,
     PlannerStatus,
     ServeCommand,
+    SimStatus,
 )
 from runtime.deployment import build
 from runtime.lockstep import FrameBarrier, answered_tick
@@ -60,6 +72,19 @@ BRAKE_AFTER_NS = 50_000_000
 STEP_LEAD_NS = 300_000
 #: Realtime: further behind the wall clock than this, sim time slips instead of catching up [ns].
 SLIP_AFTER_NS = 10_000_000
+#: The services whose liveliness tokens the bridge watches: every other service of its profile.
+WATCHED: tuple[str, ...] = tuple(s.name for s in graph.services_in("sim") if s.name != graph.SIM_BRIDGE.name)
+#: Without a liveliness subscriber (a test's session): wall time between two looks at the tokens [s]; a
+#: token is gone after two looks without it.
+ALIVE_POLL_S = 0.02
+#: Lockstep: when a service the driver depends on goes, the world waits this long [s] (wall) before the next
+#: tick, so that the driver, which watches the same tokens, brakes from about the same tick of sim time.
+LOSS_GRACE_S = 0.2
+#: A SimStatus goes out at this period of sim time, and on every change [ns].
+STATUS_PERIOD_NS = 1_000_000_000
+#: The counters a SimStatus carries.
+STATUS_COUNTERS = ("participants_lost", "participants_back", "answer_timeouts", "ticks_braked_without_driver",
+                   "frame_sets_not_waited_for")
 
 
 class AnswerTimeoutError(RuntimeError):
@@ -75,11 +100,16 @@ class _Inbox:
         self.answered_obs_seq = -1
         self.barrier = barrier  # lockstep: the planner's answers go in here (under `cond`)
         self.serves: deque[ServeCommand] = deque()
+        self.newest_torque_seq = -1  # the newest tick the driver answered
+        self.planner_idle_s = 0.0  # wall time (monotonic) of the planner's last "no observation" status [s]
+        self.alive: frozenset[str] | None = None  # the WATCHED services holding their token (None: not looked yet)
+        self._absent_looks: Counter[str] = Counter()
 
     def on_torque(self, _key: str, msg: JointTorque) -> None:
         tau = None if msg.brake else np.asarray(msg.tau)
         with self.cond:
             self.torques[msg.seq] = tau
+            self.newest_torque_seq = max(self.newest_torque_seq, msg.seq)
             self.cond.notify_all()
 
     def take_answer(self, seq: int) -> tuple[int, np.ndarray | None] | None:
@@ -97,7 +127,9 @@ class _Inbox:
             return newest, tau
 
     def on_planner_status(self, _key: str, msg: PlannerStatus) -> None:
-        if msg.obs_seq is None:
+        if msg.obs_seq is None:  # the planner, alive, has had no observation to answer for a while
+            with self.cond:
+                self.planner_idle_s = time.monotonic()
             return
         with self.cond:
             if msg.obs_seq > self.answered_obs_seq:
@@ -108,6 +140,33 @@ class _Inbox:
     def on_serve(self, _key: str, msg: ServeCommand) -> None:
         with self.cond:
             self.serves.append(msg)
+
+    def on_token(self, name: str, present: bool) -> None:
+        """A liveliness token appeared or went (the push subscriber): taken at once."""
+        if name not in WATCHED:
+            return
+        with self.cond:
+            if present:
+                self._absent_looks[name] = 0
+            before = self.alive or frozenset()
+            alive = before | {name} if present else before - {name}
+            if self.alive is None or alive != self.alive:
+                self.alive = alive
+                self.cond.notify_all()
+
+    def looked(self, present: set[str]) -> bool:
+        """One look at the liveliness tokens (`present`: whose are there). A service is alive at once when
+        its token is there, and gone after two looks without it (one empty reply must not stop a lockstep
+        wait). True when `alive` changed."""
+        with self.cond:
+            for name in WATCHED:
+                self._absent_looks[name] = 0 if name in present else self._absent_looks[name] + 1
+            before = self.alive
+            self.alive = frozenset(n for n in WATCHED if n in present or (
+                before is not None and n in before and self._absent_looks[n] < 2))
+            if self.alive != before:
+                self.cond.notify_all()
+            return self.alive != before
 
 
 class _NextDraw:
@@ -166,9 +225,14 @@ class SimBridge:
         cams = self.world.config.cameras.names
         self._pub_frame = {c: s.publisher(keys.camera_frame_key(c), block=lockstep) for c in cams}
         self._pub_calib = {c: s.publisher(keys.camera_calibration_key(c), block=True) for c in cams}
+        self._pub_status = s.publisher(keys.SIM_STATUS, block=True)
         s.subscribe(keys.SIM_WAM_TORQUE, self.inbox.on_torque)
         s.subscribe(keys.PLANNER_STATUS, self.inbox.on_planner_status)
         s.subscribe(keys.SIM_SERVE, self.inbox.on_serve)
+        if config.pucks_dir:  # the arm also as simulated WAM pucks on a CAN bus (sim_bridge/pucks.py)
+            from sim_bridge.pucks import expose_arm
+
+            self._pub_state = expose_arm(config.pucks_dir, self._pub_state, self.inbox.on_torque, lockstep, s.log)
         # Frames are rendered in their own thread (MuJoCo releases the GIL while rendering), so a 5-10 ms
         # render never stalls the 2 ms control loop; snapshots keep the picture at its capture time.
         self._snapshots: queue.Queue[FrameSnapshot | None] = queue.Queue()
@@ -178,6 +242,21 @@ class SimBridge:
         self._answered_ns = 0  # realtime: sim time at which that answer was first applied
         # every wait_for participant has answered, so serves may begin (lockstep: the barrier sees to it)
         self._stack_answering = config.mode == "lockstep"
+        # faults (the module's docstring): who is missing since when [sim ns], and why
+        self._watch_thread = threading.Thread(target=self._watch_alive, name="alive-watch", daemon=True)
+        self._token_subscriber: Any = None
+        self._seen_alive: frozenset[str] | None = None  # inbox.alive as last taken in
+        self._ever_alive: set[str] = set()
+        self._gone: dict[str, int] = {}  # service -> sim time its token went (or since start, never seen)
+        self._silent: dict[str, int] = {}  # service -> sim time it was found alive but not answering
+        self._why: dict[str, str] = {}
+        self._back_ns: dict[str, int] = {}  # service -> sim time its token came back
+        self._away: dict[str, int] = {}  # lockstep participant not waited for -> its newest answer then
+        self._driver_from_tick = 0  # lockstep: the first tick whose answer is waited for (after a return)
+        self._trajectory_floor = -1  # LockstepTick names no trajectory <= this (a returned driver lacks them)
+        self._next_status_ns = 0
+        self._newest_frame_seq = -1  # the newest frame set captured
+        self.epoch = 0  # set as the run begins (run())
 
     # ---- the loop --------------------------------------------------------------------------------------
     def run(self) -> None:
@@ -186,10 +265,12 @@ class SimBridge:
         end_ns = int(cfg.duration_s * 1e9) if cfg.duration_s > 0 else None
         if cfg.render:
             self._render_thread.start()
+        self._watch_thread.start()
         self.service.ready(mode=cfg.mode, seed=cfg.seed, cameras=",".join(self.world.config.cameras.names))
         if lockstep:
             self._wait_for_participants()  # publishes the calibrations: vision waits for them to start
         self._wall_start_ns = time.monotonic_ns()  # realtime: wall time of sim time 0 (moves when time slips)
+        self.epoch = time.time_ns()  # ArmState.epoch: this run of the world; a restarted sim_bridge is a new epoch
         while not self.service.stopping.is_set():
             t_k = self.world.time_ns
             if end_ns is not None and t_k >= end_ns:
@@ -198,23 +279,28 @@ class SimBridge:
             if t_k >= self._next_calibration_ns:
                 self._publish_calibrations(t_k)
                 self._next_calibration_ns += CALIBRATION_PERIOD_NS
+            self._check_presence(t_k)
+            if t_k >= self._next_status_ns:
+                self._publish_status(t_k)
             self._pub_clock.put(Clock(stamp_ns=t_k))
             if lockstep and "planner" in cfg.wait_for:
                 self._wait_for_planner(t_k)
             k = self.world.ticks
-            arm = self.world.arm_state()  # the ArmState of tick k
+            arm = self.world.arm_state(self.epoch)  # the ArmState of tick k
             if self._pub_tick is not None:
-                self._pub_tick.put(LockstepTick(stamp_ns=t_k, seq=k,
-                                                trajectory_seq=self.barrier.required_trajectory_seq))
+                self._pub_tick.put(LockstepTick(stamp_ns=t_k, seq=k, trajectory_seq=self._named_trajectory()))
             self._pub_state.put(arm)
             answered = k - cfg.torque_delay_ticks
             if lockstep and "wam_driver" in cfg.wait_for:
                 tick = answered_tick(k, cfg.torque_delay_ticks)
-                tau = None if tick is None else self._wait_for_torque(tick)  # brakes until the first answer
+                tau = None if tick is None else self._lockstep_torque(tick)  # brakes until the first answer
             else:
                 if not lockstep:
                     self._sleep_until(t_k + self.world.config.control_period_ns - STEP_LEAD_NS)
                 tau = self._realtime_torque(answered, t_k)
+                if "wam_driver" in self._gone:  # the driver is dead: brake now, not after BRAKE_AFTER_NS
+                    tau = None
+                    self.service.count("ticks_braked_without_driver")
             result = self.world.step(tau)
             self._publish_step(result)
             if not lockstep:
@@ -260,14 +346,21 @@ class SimBridge:
             commands = [c for c in self.inbox.serves if c.stamp_ns <= t_k]
             for c in commands:
                 self.inbox.serves.remove(c)
-        from sim_bridge.launcher import BallState
+        from sim_bridge.launcher import BallState, check_serve
 
         for cmd in commands:
             if cmd.mode == "launcher":
                 state, aim = self._next_draw.take()
                 self.world.serve(state, ball_id=cmd.ball_id, aim=aim)
             else:
-                self.world.serve(BallState(tuple(cmd.p0_WB), tuple(cmd.v0_WB), tuple(cmd.w0_WB)), ball_id=cmd.ball_id)
+                state = BallState(tuple(cmd.p0_WB), tuple(cmd.v0_WB), tuple(cmd.w0_WB))
+                try:  # a finite but absurd serve (1e6 m/s, outside the hall) is refused like a serve file's
+                    check_serve(state, f"{keys.SIM_SERVE} ball {cmd.ball_id}")
+                except ValueError as exc:
+                    self.service.count("serves_refused")
+                    self.service.warning_limited("serves_refused", "serve refused", reason=str(exc))
+                    continue
+                self.world.serve(state, ball_id=cmd.ball_id)
             self.service.info("serve", ball_id=cmd.ball_id, mode=cmd.mode)
         if not self._stack_answering:
             self._stack_answering = self._participants_answer()
@@ -314,6 +407,7 @@ class SimBridge:
         for snapshot in result.snapshots:
             self._snapshots.put(snapshot)
             self.barrier.captured(snapshot.seq, snapshot.stamp_ns)
+            self._newest_frame_seq = snapshot.seq
         for o in result.outcomes:
             self._pub_outcome.put(o)
             self.service.info("outcome", ball_id=o.ball_id, outcome=o.outcome)
@@ -323,30 +417,187 @@ class SimBridge:
         for cam, pub in self._pub_calib.items():
             pub.put(dataclasses.replace(self.world.calibration(cam), stamp_ns=t_k))
 
+    # ---- who is there (faults) ------------------------------------------------------------------------
+    def _watch_alive(self) -> None:
+        """Watch the liveliness tokens: a subscriber (a token goes within milliseconds of its process's end,
+        kill -9 included), or, on a session without one, a look every ALIVE_POLL_S."""
+        declare = getattr(self.service.session.liveliness(), "declare_subscriber", None)
+        if declare is not None:
+            def on_token(sample: Any) -> None:
+                self.inbox.on_token(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind != zenoh.SampleKind.DELETE)
+
+            self._look()  # the tokens there now, before any change
+            self._token_subscriber = declare(keys.ALIVE, on_token, history=True)
+            return
+        while not self.service.stopping.is_set():
+            self._look()
+            self.service.stopping.wait(ALIVE_POLL_S)
+
+    def _look(self) -> None:
+        """One look at the liveliness tokens (one query for all of them)."""
+        try:
+            replies = self.service.session.liveliness().get(keys.ALIVE, timeout=1.0)
+            present = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+        except Exception as exc:  # the session is closing, or a broken reply: look again
+            if not self.service.stopping.is_set():
+                self.service.count("alive_watch_errors")
+                self.service.log.debug("liveliness look failed", extra={"fields": {"error": repr(exc)}})
+            return
+        self.inbox.looked(present)
+
+    def _participant(self, service: str) -> str:
+        """The lockstep participant whose answers depend on `service` (vision answers through the planner)."""
+        return "planner" if service == "vision" else service
+
+    def _newest_asked(self) -> dict[str, int]:
+        """What each participant has been asked so far: the newest tick out, the newest frame set captured.
+        One that stopped counting counts again once it answers something newer than this was then: it has
+        caught up, and answers every later one in order."""
+        return {"wam_driver": self.world.ticks - 1, "planner": self._newest_frame_seq}
+
+    def _stop_waiting(self, participant: str) -> None:
+        if participant in self.config.wait_for and participant not in self._away:
+            self._away[participant] = self._newest_asked()[participant]
+
+    def _check_presence(self, t_ns: int) -> None:
+        """Take in what the token watch saw and whether a participant that was not waited for answers again;
+        log, count and report (SimStatus) every change once."""
+        inbox = self.inbox
+        with inbox.cond:
+            alive = inbox.alive
+            marks = {"wam_driver": inbox.newest_torque_seq, "planner": inbox.answered_obs_seq}
+        changed = grace = False
+        if alive is not self._seen_alive and alive is not None:
+            self._seen_alive = alive
+            for who in WATCHED:
+                if who not in alive and who not in self._gone:
+                    changed = True
+                    self._gone[who] = t_ns
+                    if who in self._ever_alive:
+                        self._why[who] = "left the bus (its liveliness token went)"
+                        self.service.count("participants_lost")
+                    else:
+                        self._why[who] = "is not on the bus"
+                    if who == "wam_driver":
+                        self._why[who] += ": the arm is on its brakes"
+                    (self.service.warning if who in self._ever_alive else self.service.info)(
+                        f"{who} {self._why[who]}", sim_time_s=f"{t_ns / 1e9:.3f}")
+                    self._stop_waiting(self._participant(who))
+                    grace = grace or (who in self._ever_alive and who != "wam_driver" and self.config.mode == "lockstep"
+                                      and "wam_driver" in self.config.wait_for and "wam_driver" not in self._away)
+                elif who in alive and (who in self._gone or who not in self._ever_alive):
+                    changed = True
+                    if who in self._gone and who in self._ever_alive:
+                        self.service.count("participants_back")
+                        self.service.info(f"{who} is back on the bus", sim_time_s=f"{t_ns / 1e9:.3f}")
+                        if self._participant(who) in self._away:  # from what is asked from now on
+                            self._away[self._participant(who)] = self._newest_asked()[self._participant(who)]
+                            self._back_ns[who] = t_ns
+                        if who == "planner":  # a new planner numbers its trajectories anew
+                            with inbox.cond:
+                                self.barrier.forget_trajectories()
+                            self._trajectory_floor = -1
+                    self._gone.pop(who, None)
+                    self._silent.pop(who, None)
+                    self._why[who] = "is back on the bus; not waited for until it answers"
+                    if who not in self._back_ns:
+                        self._why.pop(who)
+                if who in alive:
+                    self._ever_alive.add(who)
+        for participant, mark in list(self._away.items()):
+            needs = ("wam_driver",) if participant == "wam_driver" else ("planner", "vision")
+            if marks[participant] <= mark or any(n in self._gone for n in needs):
+                continue
+            changed = True
+            del self._away[participant]
+            for n in needs:
+                self._silent.pop(n, None)
+                self._why.pop(n, None)
+                self._back_ns.pop(n, None)
+            if participant == "wam_driver":
+                with inbox.cond:  # its first answer since: from that tick on it answers every tick
+                    self._driver_from_tick = min((q for q in inbox.torques if q > mark), default=marks[participant])
+                self.service.info("wam_driver answers again: waiting for it from tick", tick=self._driver_from_tick)
+            else:
+                self.service.info("planner answers again: waiting for it from frame set", frame_set=marks[participant])
+        if changed:
+            self._publish_status(t_ns)
+        if grace:  # the driver brakes for it too: let it see the loss before the next tick goes out
+            self.service.stopping.wait(LOSS_GRACE_S)
+
+    def _named_trajectory(self) -> int | None:
+        """Lockstep: the trajectory seq tick k names to the driver (see `_trajectory_floor`)."""
+        seq = self.barrier.required_trajectory_seq
+        if "wam_driver" in self._gone:  # a driver that joins now holds none of the trajectories acknowledged so far
+            self._trajectory_floor = max(self._trajectory_floor, -1 if seq is None else seq)
+        return seq if seq is not None and seq > self._trajectory_floor else None
+
+    def _publish_status(self, t_ns: int) -> None:
+        missing = {**self._gone, **self._silent}
+        for who, back_ns in self._back_ns.items():  # back on the bus, but its participant does not answer yet
+            missing.setdefault(who, back_ns)
+        reason = "; ".join(f"{who} {self._why.get(who, 'is missing')}" for who in sorted(missing))
+        reason = (reason or "every service answers").encode()[:256].decode(errors="ignore")
+        counters = self.service.counters()
+        self._pub_status.put(SimStatus(stamp_ns=t_ns, epoch=self.epoch, missing=missing, reason=reason,
+                                       counters={n: counters.get(n, 0) for n in STATUS_COUNTERS}))
+        self._next_status_ns = t_ns + STATUS_PERIOD_NS
+
+    def _timed_out(self, participant: str, what: str, since_s: float) -> None:
+        """Lockstep: `participant` (alive) did not answer `what` in time: name the one that did not answer and
+        carry on without it until it answers again."""
+        t_ns = self.world.time_ns
+        with self.inbox.cond:
+            planner_idle = self.inbox.planner_idle_s > since_s
+        # the planner answers every observation and, with none coming, says so: then vision is the silent one
+        who = "vision" if participant == "planner" and planner_idle else participant
+        self._silent[who] = t_ns
+        self._why[who] = (f"did not answer {what} within {self.config.answer_timeout_s:g} s (alive): carrying on "
+                          "without it")
+        if who == "wam_driver":
+            self._why[who] += ", the arm on its brakes"
+        self.service.count("answer_timeouts")
+        self.service.log.error(f"{who} {self._why[who]}", extra={"fields": {"sim_time_s": f"{t_ns / 1e9:.3f}"}})
+        self._stop_waiting(participant)
+        self._publish_status(t_ns)
+
     # ---- lockstep waits --------------------------------------------------------------------------------
-    def _wait(self, ready: Any, what: str, counter: str) -> None:
-        """Block until `ready()`; the wall time spent waiting adds to the counter `counter` [us], which
-        tells where a lockstep run's time goes (`tt bench` reports it)."""
+    def _wait(self, ready: Any, participant: str, what: str, counter: str) -> bool:
+        """Block until `ready()`; False, without it, when `participant` stops counting meanwhile (its token
+        went, or it timed out after answer_timeout_s). The wall time spent waiting adds to the counter
+        `counter` [us], which tells where a lockstep run's time goes (`tt bench` reports it)."""
+        cond = self.inbox.cond
         start = time.monotonic()
         deadline = start + self.config.answer_timeout_s
-        with self.inbox.cond:
-            while not ready():
-                if self.service.stopping.is_set():
-                    return
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise AnswerTimeoutError(f"no answer from {what} within {self.config.answer_timeout_s} s")
-                self.inbox.cond.wait(min(remaining, 0.1))
+        while True:
+            with cond:
+                if ready():
+                    break
+            if self.service.stopping.is_set():
+                return False
+            self._check_presence(self.world.time_ns)
+            if participant in self._away:
+                return False
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self._timed_out(participant, what, start)
+                return False
+            with cond:
+                if not ready() and self.inbox.alive is self._seen_alive:
+                    cond.wait(min(remaining, 0.1))
         self.service.count(counter, round((time.monotonic() - start) * 1e6))
+        return True
 
     def _wait_for_participants(self) -> None:
         """Lockstep starts only when every participant is alive and listening: a lost first tick would
-        stall the run."""
+        stall the run. The planner answers only with vision, so it waits for vision's token too."""
         deadline = time.monotonic() + self.config.startup_timeout_s
         listening = {"wam_driver": [self._pub_state, self._pub_tick], "planner": [next(iter(self._pub_frame.values()))]}
+        needs = {"wam_driver": ("wam_driver",), "planner": ("planner", "vision")}
         next_calibration = time.monotonic() + 1.0
         for who in self.config.wait_for:
-            while not (self.service.is_alive(who, 0.5) and all(p.has_subscribers() for p in listening[who])):
+            while not (all(self.service.is_alive(n) for n in needs[who])
+                       and all(p.has_subscribers() for p in listening[who])):
                 if time.monotonic() > next_calibration:  # republish: late subscribers need them
                     self._publish_calibrations(0)
                     next_calibration = time.monotonic() + 1.0
@@ -356,23 +607,37 @@ class SimBridge:
                     raise AnswerTimeoutError(f"lockstep participant {who} is not on the bus after "
                                              f"{self.config.startup_timeout_s} s")
                 time.sleep(0.05)
+            for n in needs[who]:  # the first tick must see them as the wait did, whatever the token watch has seen
+                self.inbox.on_token(n, True)
             self.service.info("participant ready", service=who)
 
-    def _wait_for_torque(self, seq: int) -> np.ndarray | None:
-        """The answer to tick seq: a torque, or None when the driver asks for the brakes."""
-        self._wait(lambda: seq in self.inbox.torques, f"wam_driver for tick {seq}", "lockstep_wait_driver_us")
+    def _lockstep_torque(self, seq: int) -> np.ndarray | None:
+        """The answer to tick seq, or None (the brakes): the driver asked for them, or it is not waited for
+        (gone, silent, or back but seq is older than its first answer since)."""
+        if "wam_driver" in self._away or seq < self._driver_from_tick:
+            with self.inbox.cond:
+                for k in [k for k in self.inbox.torques if k <= seq]:
+                    del self.inbox.torques[k]
+            self.service.count("ticks_braked_without_driver")
+            return None
+        if not self._wait(lambda: seq in self.inbox.torques, "wam_driver", f"tick {seq}", "lockstep_wait_driver_us"):
+            return None
         with self.inbox.cond:
             tau = self.inbox.torques.pop(seq, None)
         return tau
 
     def _wait_for_planner(self, t_k: int) -> None:
-        """Lockstep step 1 (runtime/lockstep.py): the planner has answered every frame set due at t_k."""
+        """Lockstep step 1 (runtime/lockstep.py): the planner has answered every frame set due at t_k (not
+        waited for while the planner or vision is missing)."""
         due = self.barrier.due(t_k)
         if not due:
             return
         last = due[-1]
-        self._wait(lambda: self.inbox.answered_obs_seq >= last, f"planner for frame set {last}",
-                   "lockstep_wait_planner_us")
+        if "planner" in self._away or not self._wait(lambda: self.inbox.answered_obs_seq >= last, "planner",
+                                                     f"frame set {last}", "lockstep_wait_planner_us"):
+            with self.inbox.cond:
+                unanswered = sum(1 for seq in due if seq > self.inbox.answered_obs_seq)
+            self.service.count("frame_sets_not_waited_for", unanswered)
         self.barrier.take_due(t_k)
         with self.inbox.cond:
             self.barrier.settle(last)

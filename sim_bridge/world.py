@@ -8,8 +8,10 @@ the period. Everything it reports carries the simulation time in integer nanosec
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
+from xml.etree import ElementTree
 
 import mujoco
 import numpy as np
@@ -98,10 +100,50 @@ class CameraRenderer:
         self._renderer.close()
 
 
+class SceneFileError(ValueError):
+    """A scene file (scene.xml, or the wam7.xml it includes) that is missing or not the world; names the file."""
+
+
+def _compile_scene(path: Path) -> mujoco.MjModel:
+    """The scene's MuJoCo model, or SceneFileError naming the file."""
+    if not path.is_file():
+        raise SceneFileError(f"scene file not found: {path}")
+    try:
+        model = mujoco.MjModel.from_xml_path(str(path))
+        for name in ("launcher", "ball", "table"):  # what the world and the launcher look up by name
+            model.body(name)
+        model.joint("ball_free")
+        for joint in ARM_JOINTS:
+            model.joint(joint)
+    except (ValueError, KeyError) as exc:  # MuJoCo's parse and compile errors, and missing names
+        message = " ".join(str(exc).split())  # one line
+        if "Include error" in message:  # name the included file, which MuJoCo does not
+            included = [path.parent / str(e.get("file")) for e in ElementTree.parse(path).iter("include")]
+            message = f"in the file it includes ({', '.join(map(str, included))}): {message}"
+        raise SceneFileError(f"{path}: not a usable scene (MJCF): {message}") from exc
+    return model
+
+
+@functools.lru_cache(maxsize=8)
+def _checked_scene(path: str, _mtime_ns: int, _size: int) -> None:
+    _compile_scene(Path(path))
+
+
+def check_scene_file(path: str | Path) -> None:
+    """Compile the scene once per file version, for a config's validation: SceneFileError naming the file.
+    (An edited wam7.xml that the scene includes is seen through the scene's error.)"""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        raise SceneFileError(f"scene file not found: {path}") from None
+    _checked_scene(str(path), st.st_mtime_ns, st.st_size)
+
+
 def load_scene(config: WorldConfig) -> mujoco.MjModel:
     """The scene as the world shows it (the launcher where the config puts it), also for replaying a
     recording into pictures that match what the simulation saw."""
-    model = mujoco.MjModel.from_xml_path(str(config.scene_path))
+    model = _compile_scene(Path(config.scene_path))
     model.body("launcher").pos[:] = config.launcher.p_mouth_W
     return model
 
@@ -160,11 +202,12 @@ class SimWorld:
         """Control periods stepped since the reset: the seq of the next ArmState."""
         return self._steps // self._substeps
 
-    def arm_state(self) -> ArmState:
-        """The arm's state now, as sim_bridge publishes it for control tick `ticks`."""
+    def arm_state(self, epoch: int = 0) -> ArmState:
+        """The arm's state now, as sim_bridge publishes it for control tick `ticks`; `epoch`: ArmState.epoch,
+        the id of this run of the world (its node picks it at start)."""
         d = self.data
         return ArmState(stamp_ns=self.time_ns, seq=self.ticks, q=d.qpos[self._arm_qpos].copy(),
-                        qd=d.qvel[self._arm_dof].copy(), tau_applied=self._tau_applied.copy())
+                        qd=d.qvel[self._arm_dof].copy(), tau_applied=self._tau_applied.copy(), epoch=epoch)
 
     def ball_truth(self) -> BallTruth:
         d = self.data
@@ -246,6 +289,9 @@ class SimWorld:
                     snapshots.append(snapshot)
                 else:
                     frames.extend(self._camera_renderer().render(snapshot))
+        if braked:  # held through the whole period: no sag from the last substep's gravity, no velocity
+            self.data.qpos[self._arm_qpos] = q_braked
+            self.data.qvel[self._arm_dof] = 0.0
         return StepResult(outcomes, frames, snapshots)
 
     def _ball_pv(self) -> tuple[np.ndarray, np.ndarray]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import math
 import os
 import random
 import shlex
@@ -33,11 +34,15 @@ import numpy as np
 
 from interfaces import graph, keys
 from runtime.bus import open_session
-from runtime.bus_config import BusConfig
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, load_deployment
-from runtime.service import query_counters
+from runtime.bus_config import IDENTITIES, BusConfig
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, bus_config, load_deployment
+from runtime.service import make_logger, query_counters
 from sim_bridge.config import SimBridgeConfig
-from tt.inprocess import BallRecord, InProcessStack
+from sim_bridge.launcher import load_serve_file
+from tt.credentials import run_credentials
+from tt.drops import Drops
+from tt.inprocess import BallRecord, InProcessStack, RunStoppedError, sim_budget_s
+from tt.preflight import check_deployment, sim_bridge_config
 from tt.report import summarize, timing_plots, timing_summary, write_results
 from tt.up import Stack
 from tt.workers import DEFAULT_CHUNK_BALLS, ChunkJob, ChunkResult, describe, run_bench
@@ -150,6 +155,7 @@ class Collector:
         self.stages: list[tuple[int, str]] = []  # (t_obs, stage)
         self._ball_in_play = 0
         self.probing = True  #: the timing probes are declared (the observations outlive them)
+        self.drops = Drops(make_logger("tt bench"))  #: messages it could not use, per key
 
     def attach(self, session: Any) -> tuple[list[Any], list[Any]]:
         """Subscribe; returns (what the records need for the whole run, the timing probes).
@@ -187,12 +193,13 @@ class Collector:
         return elapsed >= min_sim_ns and hit is not None and self.sim_ns > hit + 1_000_000_000
 
     def _wrap(self, fn):
-        def on(sample):
+        """A callback that decodes the sample and hands it to `fn` with its arrival time; a message that does
+        not decode, or that `fn` cannot use, is dropped and counted (`drops`), never a traceback."""
+        def use(msg):
             now = time.monotonic_ns()
-            msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
             with self.lock:
                 fn(msg, now)
-        return on
+        return self.drops.handler(use)
 
     def _on_truth(self, m, _now):
         self.sim_ns = max(self.sim_ns, m.stamp_ns)
@@ -261,17 +268,48 @@ class Collector:
                 for name, d in self.hop_latency_samples_ms().items()}
 
 
+#: --balls above this is a typo, not a benchmark.
+MAX_BALLS = 1_000_000
+#: Set by SIGTERM (or Ctrl-C): the run in progress stops cleanly, its processes stopped by pid, and
+#: tt bench exits non-zero with a message. A second signal stops at once.
+STOP = threading.Event()
+#: A run's wall-time guard [s]: this, plus this many per second of its sim-time budget (a real-time factor
+#: of 0.02, far below any machine's): it catches a stuck run, never a slow one.
+WALL_GUARD_BASE_S, WALL_GUARD_PER_SIM_S = 120.0, 50.0
+
+
+def wall_guard_s(budget_sim_s: float) -> float:
+    """The most wall time a run whose sim-time budget is `budget_sim_s` may take [s]."""
+    return WALL_GUARD_BASE_S + WALL_GUARD_PER_SIM_S * budget_sim_s
+
+
+_stop_signals: list[int] = []  #: the signals that set STOP, for the exit code (128 + the first)
+
+
+def _on_stop_signal(signum: int, _frame: Any) -> None:
+    if STOP.is_set():
+        raise KeyboardInterrupt
+    _stop_signals.append(signum)
+    STOP.set()
+
+
 def run_multiprocess(args: argparse.Namespace, out: Path, *, on_ball: Callable[[int, str], None] | None = None,
                      count_bad_serves: bool = False) -> tuple[list[BallRecord], dict[str, Any]]:
     """Serve `args.balls` balls (bad serves count only with `count_bad_serves`) to the processes on a
     reserved loopback port; `on_ball(ball_id, outcome)` per decided ball (default: a progress line)."""
-    with reserved_port() as port:
-        return _run_multiprocess(args, out, port, on_ball or ball_printer(args.balls), count_bad_serves)
+    bus = bus_config(load_deployment(args.config))
+    with reserved_port() as port, contextlib.ExitStack() as run_credentials_dir:
+        credentials = None
+        if bus.auth == "tls":  # fresh identities for this run's processes only (runtime/credentials.py)
+            credentials = Path(bus.credentials) if bus.credentials else run_credentials_dir.enter_context(
+                run_credentials(IDENTITIES))
+        return _run_multiprocess(args, out, port, on_ball or ball_printer(args.balls), count_bad_serves,
+                                 credentials)
 
 
 def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: Callable[[int, str], None],
-                      count_bad_serves: bool) -> tuple[list[BallRecord], dict[str, Any]]:
-    endpoint = f"tcp/127.0.0.1:{port}"
+                      count_bad_serves: bool, credentials: Path | None) -> tuple[list[BallRecord], dict[str, Any]]:
+    endpoint = f"{'tcp' if credentials is None else 'tls'}/127.0.0.1:{port}"
     sim_args = ["-e", endpoint, "--run-mode", args.mode, "--seed", str(args.seed)]
     if args.serves:
         sim_args += ["--serves", str(args.serves)]
@@ -280,7 +318,11 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
     extra = {"router": ["-l", endpoint], "sim_bridge": sim_args}
     for svc in graph.services_in("sim")[1:]:  # after sim_bridge: they join the bench's router
         extra[svc.name] = ["-e", endpoint, "--run-mode", args.mode]
-    stack = Stack(args.config, extra, log_file=out / "stack.log")
+    sim = sim_bridge_config(load_deployment(args.config), {"seed": args.seed, "serve_protocol": args.serve_protocol,
+                                                           "serves_file": str(args.serves) if args.serves else None})
+    budget_s = sim_budget_s(sim, args.balls)
+    serves_in_file = len(load_serve_file(args.serves)) if args.serves else None
+    stack = Stack(args.config, extra, log_file=out / "stack.log", credentials=credentials)
     collector = Collector()
     with _live_lock:
         _live_stacks.add(stack)
@@ -290,7 +332,8 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
         deadline = time.monotonic() + 60
         while session is None:
             try:
-                session = open_session(BusConfig(connect=(endpoint,)))
+                session = open_session(BusConfig(connect=(endpoint,), auth="none" if credentials is None else "tls",
+                                                 credentials=str(credentials or "")), graph.OPERATOR.name)
             except ConnectionError:
                 if time.monotonic() > deadline:
                     raise
@@ -306,6 +349,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
             dead = stack.dead()
             if dead:
                 raise RuntimeError(f"{dead[0]} exited with code {dead[1]} (log: {out / 'stack.log'})")
+            _check_bounds(collector, sim0, started, budget_s)
             if frame_probe is None and sim0 is not None and collector.probing:
                 frame_probe = collector.attach_frame_probe(session)
                 probes.append(frame_probe)
@@ -326,8 +370,8 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                 shown = len(collector.decided)
             for b, outcome in rows:
                 on_ball(b, outcome)
-            if len(decided) >= args.balls:
-                break
+            if len(decided) >= args.balls or (serves_in_file is not None and shown >= serves_in_file):
+                break  # every ball, or every serve of the file, decided
             time.sleep(0.05)
         wall = time.monotonic() - wall0
         cpu_s = {name: used - cpu0_s.get(name, 0.0) for name, used in stack.cpu_seconds().items()}
@@ -379,6 +423,21 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
     return records, extra_meta
 
 
+def _check_bounds(collector: Collector, sim0: int | None, started: float, budget_s: float) -> None:
+    """Stop a multi-process run (RunStoppedError) on SIGTERM, past its sim-time budget, or past its wall guard."""
+    with collector.lock:
+        decided = [collector.records[b] for b in collector.decided]
+        sim_s = 0.0 if sim0 is None else (collector.sim_ns - sim0) / 1e9
+    if STOP.is_set():
+        raise RunStoppedError(f"the run ended after {len(decided)} decided balls", decided)
+    if sim_s > budget_s:
+        raise RunStoppedError(f"{len(decided)} balls decided in {budget_s:g} s of sim time, the most such a run "
+                              "can take: nothing is being decided", decided)
+    if time.monotonic() - started > wall_guard_s(budget_s):
+        raise RunStoppedError(f"{len(decided)} balls decided in {wall_guard_s(budget_s):g} s of wall time, the "
+                              "most this run may take", decided)
+
+
 def run_inprocess(args: argparse.Namespace, *, on_ball: Callable[[int, str], None] | None = None,
                   count_bad_serves: bool = False) -> tuple[list[BallRecord], dict[str, Any]]:
     """Serve `args.balls` balls to InProcessStack; the meta's `timing_samples_ms` (every call's time) is
@@ -386,9 +445,12 @@ def run_inprocess(args: argparse.Namespace, *, on_ball: Callable[[int, str], Non
     stack = InProcessStack(args.config, ball_source=args.ball_source, seed=args.seed,
                            serves_file=args.serves, record_stroke=True, serve_protocol=args.serve_protocol)
     show = on_ball or ball_printer(args.balls)
+    if on_ball is None:
+        print(f"serving {args.balls} balls to the stack in this process (Ctrl-C or SIGTERM stops it)", flush=True)
     try:
         records = stack.run(args.balls, on_outcome=lambda o: show(o.ball_id, o.outcome),
-                            count_bad_serves=count_bad_serves)
+                            count_bad_serves=count_bad_serves, should_stop=STOP.is_set,
+                            max_wall_s=wall_guard_s(stack.sim_budget_s(args.balls)))
     finally:
         stack.close()
     st = stack.stats
@@ -398,7 +460,8 @@ def run_inprocess(args: argparse.Namespace, *, on_ball: Callable[[int, str], Non
     return records, {"sim_time_s": sim_s, "wall_time_s": st.wall_s, "real_time_factor": sim_s / st.wall_s,
                      "timings_ms": timing_summary(samples_ms), "timing_samples_ms": samples_ms,
                      "stroke": (stack.stroke, stack.stages),
-                     "counters": {"planner": vars(stack.planner.counters),
+                     "counters": {"launcher": {"redraws_after_failed_solve": stack.world.launcher.solve_failures},
+                                  "planner": vars(stack.planner.counters),
                                   "driver": {k: v for k, v in stack.driver.counters.items() if v}}}
 
 
@@ -533,8 +596,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scheduler-timeout", type=float, default=10.0,
                         help="give up reaching the scheduler, and waiting for its first worker, after S s")
     args = parser.parse_args(argv)
-    if args.balls < 1:
-        parser.error("--balls must be at least 1")
+    if not 1 <= args.balls <= MAX_BALLS:
+        parser.error(f"--balls must be between 1 and {MAX_BALLS}, got {args.balls}")
+    if args.seed < 0:
+        parser.error(f"--seed must not be negative, got {args.seed}")
+    if not (math.isfinite(args.scheduler_timeout) and args.scheduler_timeout > 0):
+        parser.error(f"--scheduler-timeout must be a positive number of seconds, got {args.scheduler_timeout}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out: {args.out} exists and is not a directory")
     if args.workers is None and (args.chunk_balls is not None or args.scheduler):
         parser.error("--chunk-balls and --scheduler need --workers N")
     if args.workers is not None and args.workers < 1:
@@ -548,14 +617,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.inprocess and args.mode == "realtime":
         parser.error("--inprocess runs in the lockstep order only")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
+    try:  # every process's config, with this run's overrides, before anything starts
         doc = load_deployment(args.config)
+        check_deployment(doc, sim_overrides={"seed": args.seed, "serve_protocol": args.serve_protocol,
+                                             "serves_file": str(args.serves) if args.serves else None,
+                                             "mode": args.mode},
+                         lockstep=args.inprocess or args.mode == "lockstep")
+        if sim_bridge_config(doc).serve_period_s == 0:
+            raise ConfigError(f"{doc['_path']}: sim_bridge.serve_period_s = 0: tt bench needs automatic serves "
+                              "(a period > 0)")
     except ConfigError as exc:
         print(f"tt bench: {exc}", file=sys.stderr)
         return 2
-    args.out.mkdir(parents=True, exist_ok=True)
-    interrupted = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"tt bench: --out: cannot create {args.out}: {exc}", file=sys.stderr)
+        return 2
+    STOP.clear()
+    _stop_signals.clear()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, _on_stop_signal)
     serves = None
     if args.workers is not None and args.serves is not None:  # read here, sent to the chunks in slices
         from sim_bridge.launcher import load_serve_file
@@ -572,8 +654,19 @@ def main(argv: list[str] | None = None) -> int:
             records, meta = run_bench(args, serves, run_chunk, None if args.inprocess else stop_live_stacks)
         else:
             records, meta = run_inprocess(args) if args.inprocess else run_multiprocess(args, args.out)
-    except (RuntimeError, ConnectionError) as exc:
+    except KeyboardInterrupt:  # a second signal: the finally blocks have stopped the processes
+        print("tt bench: interrupted", file=sys.stderr)
+        return 130
+    except (RuntimeError, ConnectionError, ConfigError, OSError) as exc:
+        if STOP.is_set():
+            signum = _stop_signals[0] if _stop_signals else signal.SIGTERM
+            print(f"tt bench: stopped by {signal.Signals(signum).name}: {exc}", file=sys.stderr)
+            return 128 + signum
         print(f"tt bench: {exc}", file=sys.stderr)
+        return 1
+    if not records:
+        print("tt bench: no ball was decided (no serves: sim_bridge.serve_period_s = 0, or every serve of the "
+              "file is done)", file=sys.stderr)
         return 1
     meta.pop("timing_samples_ms", None)
     stroke = meta.pop("stroke")

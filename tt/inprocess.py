@@ -38,7 +38,7 @@ from sim_bridge.config import SimBridgeConfig
 from sim_bridge.launcher import load_serve_file
 from sim_bridge.referee import Outcome
 from sim_bridge.serving import ServeSchedule
-from sim_bridge.world import CameraRenderer, SimWorld
+from sim_bridge.world import CameraRenderer, SimWorld, WorldConfig
 
 BALL_SOURCES = ("truth", "vision")
 
@@ -234,18 +234,68 @@ class InProcessStack:
         self.world.close()
 
     # ---- a run -------------------------------------------------------------------------------------------
+    def sim_budget_s(self, balls: int) -> float:
+        """Sim time a run of `balls` may take at most [s] (`sim_budget_s`)."""
+        return sim_budget_s(self.sim, balls, self.world.config.referee_timeout_ns)
+
     def run(self, balls: int, on_outcome: Callable[[Outcome], None] | None = None,
-            max_sim_s: float | None = None, count_bad_serves: bool = False) -> list[BallRecord]:
+            max_sim_s: float | None = None, count_bad_serves: bool = False,
+            should_stop: Callable[[], bool] | None = None, max_wall_s: float | None = None) -> list[BallRecord]:
         """Serve until `balls` have an outcome (bad serves do not count, unless `count_bad_serves`: a slice
-        of a serve file is done when every serve in it has an outcome); returns their records."""
+        of a serve file is done when every serve in it has an outcome); returns their records.
+
+        Bounded: it also ends when the schedule has nothing more to serve and no ball is in play (a serve
+        file shorter than `balls`, no automatic serves). RunStoppedError when `max_sim_s` of sim time (default
+        `sim_budget_s(balls)`) or `max_wall_s` of wall time pass first, or `should_stop()` (checked every
+        STOP_CHECK_TICKS ticks, e.g. a SIGTERM's flag) turns true; it carries the records so far."""
         started = time.perf_counter()
-        limit_ns = None if max_sim_s is None else int(max_sim_s * 1e9)
+        limit_ns = int((self.sim_budget_s(balls) if max_sim_s is None else max_sim_s) * 1e9)
         decided = 0
-        while decided < balls and (limit_ns is None or self.world.time_ns < limit_ns):
-            for outcome in self.tick():
-                if count_bad_serves or outcome.outcome != "bad_serve":
-                    decided += 1
-                if on_outcome is not None:
-                    on_outcome(outcome)
-        self.stats.wall_s = time.perf_counter() - started
+        try:
+            while decided < balls:
+                if self.world.time_ns >= limit_ns:
+                    if max_sim_s is not None:  # the caller's own bound: a normal end
+                        break
+                    raise RunStoppedError(f"{decided} of {balls} balls decided in {limit_ns / 1e9:g} s of sim time, "
+                                     "the most such a run can take: nothing is being decided",
+                                     self._decided_records())
+                if self.stats.ticks % STOP_CHECK_TICKS == 0:
+                    if should_stop is not None and should_stop():
+                        raise RunStoppedError(f"the run ended after {decided} of {balls} balls",
+                                              self._decided_records())
+                    if max_wall_s is not None and time.perf_counter() - started > max_wall_s:
+                        raise RunStoppedError(f"{decided} of {balls} balls decided in {max_wall_s:g} s of wall time, "
+                                         "the most this run may take", self._decided_records())
+                for outcome in self.tick():
+                    if count_bad_serves or outcome.outcome != "bad_serve":
+                        decided += 1
+                    if on_outcome is not None:
+                        on_outcome(outcome)
+                if self.schedule.finished and not self._ball.in_play and not self.world.referee.active:
+                    break  # nothing more will be served or decided
+        finally:
+            self.stats.wall_s = time.perf_counter() - started
+        return self._decided_records()
+
+    def _decided_records(self) -> list[BallRecord]:
         return [r for r in self.records.values() if r.outcome]
+
+
+def sim_budget_s(sim: SimBridgeConfig, balls: int, referee_timeout_ns: int = WorldConfig.referee_timeout_ns) -> float:
+    """Sim time a run of `balls` may take at most [s]: the first serve, then a serve period (at least the
+    referee's timeout, which decides every ball) for each ball and as many bad serves again, and ten more.
+    A run past it is stuck (nothing is being decided), not slow; the multi-process bench uses it too."""
+    period_s = max(sim.serve_period_s, referee_timeout_ns / 1e9)
+    return sim.first_serve_s + (2 * balls + 10) * period_s
+
+
+#: InProcessStack.run looks at its stop flag and wall time every this many ticks (0.2 s of sim time).
+STOP_CHECK_TICKS = 100
+
+
+class RunStoppedError(RuntimeError):
+    """A run that ended before its balls were decided: stopped, or past its sim or wall time bound."""
+
+    def __init__(self, message: str, records: list[BallRecord]) -> None:
+        super().__init__(message)
+        self.records = records

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from interfaces import graph
 from runtime.bus import open_session
 from runtime.bus_config import BusConfig, add_bus_arguments, bus_from_arguments
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, add_run_mode_argument, bus_config, load_deployment
@@ -40,12 +41,13 @@ def metadata(config: Path, run_mode: str, command: str, key_exprs: list[str], **
             "keys": ",".join(key_exprs), **{k: str(v) for k, v in extra.items()}}
 
 
-def join(bus: BusConfig, timeout_s: float) -> Any:
-    """A session, retried for `timeout_s` while the router comes up."""
+def join(bus: BusConfig, timeout_s: float, identity: str = graph.OPERATOR.name) -> Any:
+    """A session as `identity` (the operator's tools by default), retried for `timeout_s` while the router
+    comes up."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            return open_session(bus)
+            return open_session(bus, identity)
         except ConnectionError:
             if time.monotonic() > deadline:
                 raise

@@ -36,12 +36,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from interfaces import keys
+from interfaces import graph, keys
 from interfaces.codec import DecodeError, Message
 from runtime.bus_config import add_bus_arguments, bus_from_arguments
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, bus_config, load_deployment
 from tt.record import join
-from tt.recording import iter_recording
+from tt.recording import iter_recording, publisher_services
 
 SPEEDS = ("realtime", "asap", "lockstep")
 #: After the last message, the session stays open this long [s] so that what is queued goes out.
@@ -169,13 +169,15 @@ def _in_table(topic: str) -> bool:
 
 def replay(path: Path, topics: Sequence[str], session: Any, speed: str, rate: float = 1.0, wait_s: float = 5.0,
            answer_timeout_s: float = 30.0, stopping: threading.Event | None = None,
-           say: Callable[[str], object] = print) -> Counter[str]:
-    """Publish the messages of `topics` from `path` on `session`; returns the count per topic."""
+           say: Callable[[str], object] = print, publishing: dict[str, Any] | None = None) -> Counter[str]:
+    """Publish the messages of `topics` from `path` on `session` (or on `publishing[topic]`, the session of
+    the topic's publisher on a secured bus); returns the count per topic."""
     import zenoh
 
     stopping = stopping or threading.Event()
     congestion = zenoh.CongestionControl.DROP if speed == "realtime" else zenoh.CongestionControl.BLOCK
-    pubs = {t: session.declare_publisher(t, congestion_control=congestion) for t in topics}
+    publishing = publishing or {}
+    pubs = {t: publishing.get(t, session).declare_publisher(t, congestion_control=congestion) for t in topics}
     answers = Answers()
     deadline = time.monotonic() + wait_s
     while not stopping.is_set() and time.monotonic() < deadline:
@@ -243,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="wait up to S seconds for a subscriber on every replayed key (default 5)")
     parser.add_argument("--answer-timeout-s", type=_positive, default=30.0, metavar="S",
                         help="lockstep: give up when an answer takes longer than S seconds of wall time")
+    parser.add_argument("--as", dest="as_identity", metavar="IDENTITY",
+                        help="publish every key as this identity of the credentials (default on a secured "
+                             "bus: each key as the service that publishes it)")
     args = parser.parse_args(argv)
     if args.rate != 1.0 and args.speed != "realtime":
         parser.error("--rate goes with --speed realtime")
@@ -261,20 +266,37 @@ def main(argv: list[str] | None = None) -> int:
     stopping = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stopping.set())
     signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    # On a secured bus the access rules let only a key's publisher put on it: each key is replayed from a
+    # session of its publisher's identity (or of --as), the answers are watched as the operator's tools.
+    identities = {t: args.as_identity or graph.OPERATOR.name for t in topics}
+    if bus.auth == "tls" and args.as_identity is None:
+        for t in topics:
+            publishers = publisher_services(t)
+            if len(publishers) != 1:
+                parser.error(f"{t} is published by {list(publishers) or 'nobody'}: name the identity to replay it as "
+                             f"with --as")
+            identities[t] = publishers[0]
+    sessions: dict[str, Any] = {}
     try:
-        session = join(bus, 20.0)
+        for identity in (graph.OPERATOR.name, *sorted(set(identities.values()))):
+            if identity not in sessions:
+                sessions[identity] = join(bus, 20.0, identity)
     except ConnectionError as exc:
         print(f"tt replay: {exc}", file=sys.stderr)
+        for s in sessions.values():
+            s.close()
         return 1
+    session = sessions[graph.OPERATOR.name]
     started = time.monotonic()
     try:
         sent = replay(args.recording, topics, session, args.speed, args.rate, args.wait_s, args.answer_timeout_s,
-                      stopping)
+                      stopping, publishing={t: sessions[i] for t, i in identities.items()})
     except ReplayError as exc:
         print(f"tt replay: {exc}", file=sys.stderr)
         return 1
     finally:
-        session.close()
+        for s in sessions.values():
+            s.close()
     wall_s = time.monotonic() - started
     print(f"tt replay: {sum(sent.values())} messages on {len(sent)} keys in {wall_s:.1f} s"
           + (" (stopped)" if stopping.is_set() else ""))

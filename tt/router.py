@@ -1,6 +1,6 @@
-"""`tt router`: the bus's Zenoh router as a Python session in router mode (the eclipse/zenoh image plays
-this role under docker compose). With credentials it refuses unknown sessions; with `acl = true` only the
-planner may publish trajectories and only the driver torques."""
+"""`tt router`: the bus's Zenoh router as a Python session in router mode (also under docker compose). With
+the deployment's credentials ([bus] auth = "tls") it refuses sessions without a valid certificate and
+password, and applies the access-control rules of runtime/bus_config.py to everything it forwards."""
 
 from __future__ import annotations
 
@@ -9,12 +9,13 @@ import json
 import signal
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 from interfaces.keys import alive_key
-from runtime.bus import open_router
-from runtime.bus_config import RouterConfig, router_config
-from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, load_deployment
+from runtime.bus import open_router, router_settings
+from runtime.bus_config import RouterConfig
+from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
 from runtime.service import make_logger
 
 
@@ -22,8 +23,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tt router", description=__doc__)
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     parser.add_argument("-l", "--listen", action="append", help="endpoint to listen on (repeatable)")
+    parser.add_argument("--credentials", type=Path, metavar="DIR",
+                        help="this deployment's credentials (`tt credentials DIR`); overrides bus.credentials")
     parser.add_argument("--print-config", action="store_true",
-                        help="print the router's zenoh config as JSON (for the eclipse/zenoh image) and exit")
+                        help="print the router's zenoh config as JSON and exit")
     args = parser.parse_args(argv)
     log = make_logger("router")
     try:
@@ -32,11 +35,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.listen:
             table["listen"] = args.listen
         router = build({"router": table, "_path": doc["_path"]}, "router", RouterConfig.from_toml)
-        base_dir = Path(doc["_path"]).parent
+        bus = bus_config(doc)
+        if args.credentials:
+            bus = replace(bus, credentials=str(args.credentials))
         if args.print_config:
-            print(json.dumps(router_config(router, base_dir), indent=2))
+            print(json.dumps(router_settings(router, bus), indent=2))
             return 0
-        session = open_router(router, base_dir)
+        session = open_router(router, bus)
     except (ConfigError, ConnectionError, ValueError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
@@ -44,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     token = session.liveliness().declare_token(alive_key("router"))
-    log.info(f"ready listen={list(router.listen)} auth={bool(router.credentials_file)} acl={router.acl}")
+    log.info(f"ready listen={list(router.listen)} auth={bus.auth}")
     stop.wait()
     token.undeclare()
     session.close()

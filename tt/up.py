@@ -14,6 +14,7 @@ spectator camera (`--record DIR`, `--record-seconds S`, `--no-record`; Ctrl-C sk
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import math
 import os
@@ -23,14 +24,18 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from interfaces import graph, keys
+from runtime.bus_config import IDENTITIES
 from runtime.config import load_config
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
-from runtime.service import make_logger
+from runtime.service import LivelinessWatch, make_logger
+from tt.credentials import run_credentials
+from tt.drops import Drops
+from tt.preflight import check_deployment
 from tt.record import metadata, run_mode_of, summary_line
 from tt.recording import (
     RECORDING_FILE,
@@ -82,11 +87,25 @@ def available(module: str) -> bool:
         return False
 
 
+def _end_with_parent() -> None:
+    """In a started process, before it runs: SIGTERM it when `tt up` (or `tt bench`) dies, even by kill -9,
+    so that no service outlives the tool that started it (Linux's PR_SET_PDEATHSIG; elsewhere nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 class Stack:
-    def __init__(self, config_path: Path, extra_args: dict[str, list[str]], log_file: Path | None = None) -> None:
-        """`log_file`: write the processes' logs there instead of to the terminal."""
+    def __init__(self, config_path: Path, extra_args: dict[str, list[str]], log_file: Path | None = None,
+                 credentials: Path | None = None) -> None:
+        """`log_file`: write the processes' logs there instead of to the terminal; `credentials`: the run's
+        credentials directory, passed to every process (`--credentials`)."""
         self.config_path = config_path
         self.extra_args = extra_args
+        self.credentials = credentials
         self.procs: dict[str, subprocess.Popen] = {}
         self._print_lock = threading.Lock()
         self._log = open(log_file, "w") if log_file is not None else None  # noqa: SIM115 (closed in stop_all)
@@ -99,8 +118,11 @@ class Stack:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.setdefault("MUJOCO_GL", "egl")
         cmd = [sys.executable, "-m", module, "--config", str(self.config_path), *self.extra_args.get(name, [])]
+        if self.credentials is not None:
+            cmd += ["--credentials", str(self.credentials)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                                start_new_session=True)  # Ctrl-C reaches tt up only; it stops the rest
+                                start_new_session=True,  # Ctrl-C reaches tt up only; it stops the rest
+                                preexec_fn=_end_with_parent)
         self.procs[name] = proc
         self.say("tt up", f"started {name} (pid {proc.pid})")
         threading.Thread(target=self._stream, args=(name, proc), daemon=True).start()
@@ -216,11 +238,23 @@ def _render_recording(stack: Stack, up_recording: UpRecording, out_dir: Path, co
     return True
 
 
+def _services_on_bus(watch: LivelinessWatch, before: set[str] | None, stack: Stack) -> set[str]:
+    """Which services hold their liveliness token now; says which left the bus and which came back (one
+    started by hand beside `tt up`, or restarted by hand after a death) since `before`."""
+    now = watch.present() & {s.name for s in graph.SERVICES}
+    if before is not None:
+        for name in sorted(before - now):
+            stack.say("tt up", f"{name} left the bus (its liveliness token went)")
+        for name in sorted(now - before):
+            stack.say("tt up", f"{name} joined the bus (started, or restarted by hand)")
+    return now
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tt up", description=__doc__)
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="deployment TOML")
     parser.add_argument("--run-mode", choices=("realtime", "lockstep"), help="override sim_bridge.mode")
-    parser.add_argument("--duration", type=float, help="stop after this much sim time [s]")
+    parser.add_argument("--duration", type=_positive_seconds, help="stop after this much sim time [s]")
     record = parser.add_mutually_exclusive_group()
     record.add_argument("--record", type=Path, default=Path("out/up"), metavar="DIR",
                         help=f"write {RECORDING_FILE} (MCAP, every key but the camera frames) and, after the "
@@ -236,9 +270,14 @@ def main(argv: list[str] | None = None) -> int:
         doc = load_deployment(args.config)
         bus = bus_config(doc)
         up = build(doc, "up", UpConfig.from_toml)
+        # every service's config, with this run's overrides, before anything starts (tt/preflight.py)
+        check_deployment(doc, services=up.started(), sim_overrides={"mode": args.run_mode, "duration_s": args.duration})
     except ConfigError as exc:
         print(f"tt up: {exc}", file=sys.stderr)
         return 2
+    run_credentials_dir = contextlib.ExitStack()  # removed when the stack is down
+    if bus.auth == "tls" and not bus.credentials:  # fresh identities for this run's processes only
+        bus = replace(bus, credentials=str(run_credentials_dir.enter_context(run_credentials(IDENTITIES))))
     sim_args = []
     if args.run_mode:
         sim_args += ["--run-mode", args.run_mode]
@@ -258,10 +297,19 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--record: cannot write {args.record / RECORDING_FILE}: {exc}")
         up_recording = UpRecording(recorder, key_exprs)
     stack = Stack(args.config, {"sim_bridge": sim_args, "wam_driver": services_args, "vision": services_args,
-                                "planner": services_args})
+                                "planner": services_args},
+                  credentials=Path(bus.credentials) if bus.auth == "tls" else None)
+    if bus.auth == "tls":
+        stack.say("tt up", f"credentials of this run: {bus.credentials} (for `tt record --credentials DIR` "
+                           f"while it runs)")
     stopping = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stopping.set())
-    signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    signals: list[int] = []  # SIGTERM: a stop asked for by another program, the exit code says so
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        signals.append(signum)
+        stopping.set()
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
 
     from runtime.bus import open_session
 
@@ -272,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         deadline = time.monotonic() + up.ready_timeout_s
         while session is None:
             try:
-                session = open_session(bus)
+                session = open_session(bus, graph.OPERATOR.name)
             except ConnectionError:
                 if time.monotonic() > deadline or stack.dead():
                     raise
@@ -281,8 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             up_recording.begin(session)
         results = {"returned": 0, "balls": 0}
 
-        def on_outcome(sample: Any) -> None:
-            msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+        def on_outcome(msg: Any) -> None:
             if msg.outcome == "bad_serve":
                 stack.say("tt up", f"ball {msg.ball_id}: bad serve (not counted)")
                 return
@@ -292,7 +339,8 @@ def main(argv: list[str] | None = None) -> int:
             stack.say("tt up", f"ball {msg.ball_id}: {msg.outcome:10s} return rate {results['returned']}/"
                                f"{results['balls']} ({100 * rate:.0f} %)")
 
-        session.declare_subscriber(keys.SIM_OUTCOME, on_outcome)
+        drops = Drops(log)  # a malformed outcome is dropped, counted and logged, never a traceback
+        session.declare_subscriber(keys.SIM_OUTCOME, drops.handler(on_outcome))
         wanted = ["router"] + [s for s in up.started() if available(graph.service(s).module)]
         for name in wanted[1:]:
             stack.start(name, graph.service(name).module)
@@ -310,10 +358,18 @@ def main(argv: list[str] | None = None) -> int:
         missing = [s for s in up.started() if not available(graph.service(s).module)]
         stack.say("tt up", "stack up: " + ", ".join(wanted) + (f" (not in this checkout: {', '.join(missing)})"
                                                              if missing else "") + "; Ctrl-C stops it")
+        # --duration: sim_bridge ends the run in sim time; this guards the wall time (a stuck run, not a slow one)
+        wall_guard = None if not args.duration else time.monotonic() + 120.0 + 50.0 * args.duration
+        on_bus: set[str] | None = None  # the services holding their liveliness token, as last looked
+        watch = LivelinessWatch(session)
         while not stopping.is_set():
+            if wall_guard is not None and time.monotonic() > wall_guard:
+                raise RuntimeError(f"the run of {args.duration:g} s of sim time did not end within "
+                                   f"{120.0 + 50.0 * args.duration:g} s of wall time; stopping the stack")
             if up_recording is not None and up_recording.checks is None and up_recording.recorder.window_over.is_set():
                 up_recording.end(session)
                 stack.say("tt up", f"recorded the first {args.record_seconds:g} s of sim time")
+            on_bus = _services_on_bus(watch, on_bus, stack)
             dead = stack.dead()
             if dead:
                 name, exit_code = dead
@@ -332,7 +388,11 @@ def main(argv: list[str] | None = None) -> int:
         if session is not None:
             session.close()
         stack.stop_all()
+        run_credentials_dir.close()
         stack.say("tt up", "stopped")
+        if signal.SIGTERM in signals:
+            stack.say("tt up", "stopped by SIGTERM")
+            code = code or 128 + signal.SIGTERM
     if up_recording is not None and recording is not None and not _render_recording(stack, up_recording, args.record,
                                                                                      recording):
         code = code or 1

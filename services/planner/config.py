@@ -15,8 +15,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from runtime.config import load_config
-from services.arm_model import DEFAULT_WAM_MJCF
+from runtime.config import Range, bounds, check_ranges, load_config
+from services.arm_model import DEFAULT_WAM_MJCF, check_arm_model_file
 from services.planner.ball_model import BallModelParams
 from services.planner.estimator import EstimatorConfig
 from services.planner.goal_solver import GoalDistribution, GoalSolverConfig
@@ -90,6 +90,12 @@ class PlannerConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"planner.{name} must be >= 0, got {value!r}")
+        # upper bounds: a value nothing could run on (a planner that spins, waits for ever) stops the start
+        check_ranges(self, "planner", t_e=Range(le=5.0), lost_timeout_ns=Range(le=10_000_000_000),
+                     latency_ns=Range(le=1_000_000_000), min_lead_ns=Range(le=1_000_000_000),
+                     future_tolerance_ns=Range(le=10_000_000_000), finish_s=Range(le=10.0),
+                     posture_speed=Range(le=10.0), min_move_s=Range(le=10.0), max_goal_tries=Range(le=100),
+                     max_attempts_per_update=Range(le=100), incoming_speed=Range(le=40.0))
         planes = [("y_vhp", self.y_vhp)]
         planes += [(f"y_vhp_alternatives[{i}]", y) for i, y in enumerate(self.y_vhp_alternatives)]
         for name, value in planes:
@@ -120,9 +126,10 @@ class PlannerConfig:
 
 @dataclass(frozen=True)
 class PlannerNodeConfig:
-    seed: int = 0  #: seed of the goal draws
+    seed: int = field(default=0, metadata=bounds(ge=0, lt=2**63))  #: seed of the goal draws
     model_path: str = str(DEFAULT_WAM_MJCF)  #: arm MJCF (by path: no sim_bridge in the lab)
-    arm_state_timeout_s: float = 10.0  #: lockstep: wait this long for the driver's state of a frame's tick
+    #: lockstep: wait this long for the driver's state of a frame's tick [s]
+    arm_state_timeout_s: float = field(default=10.0, metadata=bounds(gt=0.0, le=3600.0))
     #: Realtime: trajectories also start >= the sim clock when planning begins + this (the core's
     #: min_lead_ns) [ns]. Rendering, vision and transport take real time there, so a frame can reach the
     #: planner late; a plan started only latency_ns after it would reach the driver after its start, be
@@ -133,6 +140,10 @@ class PlannerNodeConfig:
         value = self.realtime_lead_ns
         if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 500_000_000:
             raise ValueError(f"planner.realtime_lead_ns: expected an integer in [0, 500 ms], got {value!r}")
+        try:  # a missing or corrupt wam7.xml stops the process before it starts
+            check_arm_model_file(self.model_path)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"planner.model_path: {exc}") from exc
 
 
 def split_config(table: dict[str, Any]) -> tuple[PlannerNodeConfig, PlannerConfig]:

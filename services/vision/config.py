@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from runtime.config import load_config
+from runtime.config import bounds, load_config
 
 SOURCES = ("sim", "capture")
 
@@ -15,9 +15,11 @@ SOURCES = ("sim", "capture")
 class VisionNodeConfig:
     source: str = "sim"  #: sim (frames from sim_bridge) or capture (OpenCV VideoCapture)
     cameras: tuple[str, ...] = ("cam_left", "cam_right")  #: the cameras that make a frame set
-    max_residual_px: float = 2.0  #: reprojection gate [px]
-    frame_set_timeout_ms: float = 50.0  #: answer an incomplete frame set after this much wall time
-    calibration_timeout_s: float = 30.0  #: sim: wait this long for the calibrations
+    max_residual_px: float = field(default=2.0, metadata=bounds(gt=0.0, le=100.0))  #: reprojection gate [px]
+    #: answer an incomplete frame set after this much wall time [ms]
+    frame_set_timeout_ms: float = field(default=50.0, metadata=bounds(gt=0.0, le=10_000.0))
+    #: sim: wait this long for the calibrations [s]
+    calibration_timeout_s: float = field(default=30.0, metadata=bounds(gt=0.0, le=3600.0))
     capture_devices: dict[str, str] = field(default_factory=dict)  #: capture: camera -> device index, file, URL
     calibration_dir: str = ""  #: capture: folder of <camera>.yaml calibration files
 
@@ -32,6 +34,14 @@ class VisionNodeConfig:
                 raise ValueError(f"vision.capture_devices: no device for {missing}")
             if not self.calibration_dir or not Path(self.calibration_dir).is_dir():
                 raise ValueError(f"vision.calibration_dir: {self.calibration_dir!r} is not a folder")
+            from services.vision.calibration import read_calibrations
+
+            try:  # every calibration file there is read and checked before a camera opens
+                read_calibrations(self.calibration_dir)
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"vision.calibration_dir: {exc}") from exc
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"vision.cameras: {list(self.cameras)} names a camera twice")
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> VisionNodeConfig:

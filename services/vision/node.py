@@ -5,7 +5,9 @@ video files through OpenCV VideoCapture, with calibration files in OpenCV's YAML
 services/vision/README.md). Every frame set gets exactly one answer, `p_WB` nil when the ball was not
 seen, so that the planner, and lockstep, can count on it. In realtime a set a camera never completes is
 answered from the cameras it has after `frame_set_timeout_ms`; in lockstep every set completes (the world
-publishes its frames blocking), and vision waits for it.
+publishes its frames blocking), and vision waits for it. A frame stamped before the previous one of its
+camera means that sim time restarted (a restarted sim_bridge, a new epoch): the sets and the core start
+afresh, or every frame of the new epoch would be refused as late.
 """
 
 from __future__ import annotations
@@ -22,6 +24,10 @@ from services.vision.calibration import read_calibrations
 from services.vision.config import VisionNodeConfig
 from services.vision.core import FrameSetAssembler, VisionConfig, VisionCore, configure_opencv
 from services.vision.sources import VideoSource
+
+#: A capture source that cannot be opened (the lab without its cameras or calibrations) stays reported on
+#: the bus this long, as the counter camera_source_missing of tt/admin/vision/counters, before exiting [s].
+SOURCE_MISSING_LINGER_S = 10.0
 
 
 class VisionNode:
@@ -63,6 +69,7 @@ class VisionNode:
             return
         core = VisionCore(calibrations, VisionConfig(max_residual_px=self.config.max_residual_px))
         assembler = FrameSetAssembler(self.config.cameras)
+        newest_ns: dict[str, int] = {}  # camera -> stamp of its newest frame
         # Frames are decoded by the core (it checks them against the calibrations), not by the generic
         # subscriber, so that an image is unpacked once.
         s.subscribe_payloads(keys.SIM_CAMERA_FRAME, lambda _key, payload: self._payloads.put(payload))
@@ -83,6 +90,14 @@ class VisionNode:
                 s.count("frames_refused")
                 s.warning("dropped a frame", reason=core.last_refusal)
                 continue
+            if frame.stamp_ns < newest_ns.get(frame.camera, frame.stamp_ns):
+                s.warning("sim time went back: a new epoch, frame sets start afresh", camera=frame.camera,
+                          stamp_ns=frame.stamp_ns, previous_ns=newest_ns[frame.camera])
+                s.count("epochs")
+                core = VisionCore(calibrations, VisionConfig(max_residual_px=self.config.max_residual_px))
+                assembler = FrameSetAssembler(self.config.cameras)
+                newest_ns.clear()
+            newest_ns[frame.camera] = frame.stamp_ns
             self._answer(core, assembler.add(frame))
         self._answer(core, assembler.flush())
 
@@ -98,13 +113,22 @@ class VisionNode:
     def run_capture(self) -> None:
         """Real cameras: read one frame from each camera in turn, a frame set per round."""
         cfg, s = self.config, self.service
-        calibrations = read_calibrations(cfg.calibration_dir)
-        missing = [c for c in cfg.cameras if c not in calibrations]
-        if missing:
-            raise RuntimeError(f"{cfg.calibration_dir}: no calibration for cameras {missing}")
-        core = VisionCore({c: calibrations[c] for c in cfg.cameras},
-                          VisionConfig(max_residual_px=cfg.max_residual_px))
-        sources = {c: VideoSource(cfg.capture_devices[c], camera=c) for c in cfg.cameras}
+        try:
+            calibrations = read_calibrations(cfg.calibration_dir)
+            missing = [c for c in cfg.cameras if c not in calibrations]
+            if missing:
+                raise RuntimeError(f"{cfg.calibration_dir}: no calibration for cameras {missing}")
+            core = VisionCore({c: calibrations[c] for c in cfg.cameras},
+                              VisionConfig(max_residual_px=cfg.max_residual_px))
+            sources = {c: VideoSource(cfg.capture_devices[c], camera=c) for c in cfg.cameras}
+        except RuntimeError as exc:  # SourceError too: the lab without its cameras
+            # Say so on the bus before exiting: the counters queryable (tt/admin/vision/counters) answers
+            # camera_source_missing = 1 for a while; the error itself is logged when the process exits.
+            s.count("camera_source_missing")
+            s.warning("no camera source: reporting it on the counters queryable before exiting",
+                      linger_s=SOURCE_MISSING_LINGER_S, error=str(exc))
+            s.stopping.wait(SOURCE_MISSING_LINGER_S)
+            raise
         s.ready(source="capture", cameras=",".join(cfg.cameras))
         seq = 0
         try:

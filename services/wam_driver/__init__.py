@@ -6,7 +6,8 @@ Pure parts (no Zenoh, no threads, no clock reads; time is an argument):
 - ``core``: DriverCore -- trajectories in, one clamped torque per 2 ms tick out, hold and watchdogs;
 - ``safety``: the limit checks and the torque clamp the core applies;
 - ``backends``: the hardware interface (lifecycle open/activate/read/write/deactivate/close) and the
-  registry: ``fake`` (ideal in-process arm), ``barrett`` (the real WAM's place; not implemented).
+  registry: ``fake`` (ideal in-process arm), ``sim`` (sim_bridge's arm over the bus), ``barrett`` (the real
+  WAM over its CAN bus, or sim_bridge's simulated pucks).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def tick_with_backend(core: DriverCore, backend: Backend, now_ns: int) -> tuple[
     the loop body of a node and of in-process runs; the backend must be active.
     """
     stamp_ns, q, qd = backend.read()
-    core.on_state(stamp_ns, q, qd)
+    core.on_state(stamp_ns, q, qd, backend.epoch())
     command = core.tick(now_ns)
     sent = backend.write(command.tau) if command.tau is not None else None
     return command, sent

@@ -1,17 +1,28 @@
 """The driver's control core: trajectories in, one torque per control tick out. Pure: time is an argument.
 
-A node feeds it three things and publishes what `tick` returns:
+A node feeds it four things and publishes what `tick` returns:
 
-    core.on_trajectory(msg, now_ns) -> Verdict   a JointTrajectory from the planner
-    core.on_state(stamp_ns, q, qd)  -> bool      the arm's measured state from the backend
-    core.tick(now_ns)               -> Command   once per control period: tau to write (or None),
+    core.submit(msg) / core.take_in(now_ns, ...) -> [Verdict]  JointTrajectories from the bus: a bounded
+                                                 queue, checked within a budget of work per tick
+    core.on_trajectory(msg, now_ns) -> Verdict   one trajectory checked at once (in-process callers)
+    core.on_state(stamp_ns, q, qd, epoch) -> bool  the arm's measured state from the backend
+    core.set_missing_peers(names)                the services the arm depends on that are not on the bus
+    core.tick(now_ns)               -> Command   once per control period: tau to write (or None: brakes),
                                                  WamState / WamStatus contents
+
+Queue and budget. `submit` keeps only the newest `queue_length` trajectories (older ones would be replaced
+by the newer anyway; dropped and counted). `take_in` checks them oldest first, spending at most
+`check_budget_per_tick` inverse dynamics evaluations (a trajectory's cheap checks count
+`check_base_cost`); a torque check that needs more goes on at the next tick, and the trajectory is
+joined at the time it is accepted. So the cost of refusals per tick is bounded whatever arrives.
 
 Trajectories. The core keeps a plan: trajectories, each in force from a time on. A new trajectory
 replaces the plan's future from its start t0 (or from now, if it starts in the past): the splice time
 t_s = max(t0, now). It is accepted only if it is well formed, still runs at t_s, joins what would be
 commanded at t_s without a jump (position and velocity within `splice_q_tol_rad`, `splice_qd_tol_rad_s`)
-and keeps the joint, speed and feed-forward torque limits from t_s on (services.wam_driver.safety).
+and keeps the joint, speed and feed-forward torque limits from t_s on (services.wam_driver.safety: exact
+extrema for positions and speeds, the torque at every control tick), and is no longer than
+`max_trajectory_s` with at most `max_trajectory_segments` segments.
 What "would be commanded at t_s" is the plan's trajectory at t_s if it covers t_s, otherwise the hold
 that the driver is in or will be in then. A future hold is a prediction (it will start from the measured
 state), so a trajectory checked against one is checked again, against the real hold, when it starts.
@@ -26,15 +37,27 @@ that brings the arm from its measured (q, qd) at the first such tick to rest, th
 plus PD on that posture. A trajectory that ends at time T is thus followed by a hold from the first tick
 after T, less than one control period later.
 
+Brakes (state `braked`, tick returns no torque and the node engages the backend's brakes): while a
+required peer is missing (`set_missing_peers`, from the liveliness tokens the node watches), and for
+`epoch_brake_ns` after a new epoch of the world. Then the core holds at the measured position and takes
+trajectories again; trajectories that arrive while braked are refused.
+
+Epochs and time. An arm state carries the epoch of the world it comes from (a restarted simulator starts a
+new one at t = 0): a new epoch resets the time base (plan, queue, last tick and state) and brakes. Within
+an epoch a state older than the last one is dropped and counted (`states_backwards`); only
+`backwards_states_fault` of them in a row are a fault, so one forged state cannot stop the stack.
+
 Faults (the state watchdog and the measured limits). An arm state older than `state_timeout_ns`, a
-measured state far beyond the joint or speed limits, or time running backwards is a fault: tick returns
-no torque until `reset`. In the lab the backend's deactivation then hands the arm to the WAM's safety
-module.
+measured state far beyond the joint or speed limits, or time running backwards within an epoch is a
+fault: tick returns no torque until `reset` (or a new epoch, for the timing faults). In the lab the
+backend's deactivation then hands the arm to the WAM's safety module.
 """
 
 from __future__ import annotations
 
 import operator
+from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,17 +67,20 @@ from interfaces.messages import N_JOINTS, JointTrajectory, WamState, WamStatus
 from interfaces.trajectory import JointSample, eval_quintic, evaluate, quintic_coeffs, time_span_ns
 from services.arm_model import ArmModel, feedforward_torque, load_arm_model
 from services.wam_driver.config import DriverConfig
-from services.wam_driver.safety import TrajectoryChecker, clamp_torque, malformed_reason, state_fault
+from services.wam_driver.safety import TorqueWork, TrajectoryChecker, clamp_torque, malformed_reason, state_fault
 
 REASON_MAX_BYTES = 256  #: WamStatus.reason limit
 COUNTER_NAMES = (
-    "ticks", "commands", "states", "states_refused",
-    "trajectories", "accepted", "completed",
-    "refused_malformed", "refused_fault", "refused_no_state", "refused_late", "refused_splice",
-    "refused_limits", "refused_torque", "refused_at_start",
-    "holds", "faults", "fault_state_timeout", "fault_state_limits", "fault_time", "fault_control", "resets",
+    "ticks", "commands", "states", "states_refused", "states_backwards", "epochs",
+    "trajectories", "accepted", "completed", "dropped_superseded", "dropped_epoch",
+    "refused_malformed", "refused_bounds", "refused_fault", "refused_braked", "refused_no_state",
+    "refused_late", "refused_splice", "refused_limits", "refused_torque", "refused_at_start",
+    "checks_deferred", "holds", "braked_ticks", "peer_losses",
+    "faults", "fault_state_timeout", "fault_state_limits", "fault_time", "fault_control", "resets",
     "saturated_ticks", *(f"saturated_j{j}" for j in range(1, N_JOINTS + 1)),
 )
+#: The fault kinds that a new epoch of the world clears (its clock starts again; nothing about the arm).
+EPOCH_CLEARS = ("fault_time", "fault_state_timeout")
 
 
 @dataclass(frozen=True)
@@ -84,15 +110,19 @@ class Command:
     trajectory_seq: int | None = None  #: seq of the trajectory being tracked (None when holding)
 
     def wam_state(self, tau_sent: ArrayLike | None = None) -> WamState | None:
-        """WamState of this tick, with the torque the backend reports as sent; None if nothing was commanded."""
+        """WamState of this tick, with the torque the backend reports as sent (zero on the brakes); None if
+        there is nothing to report (idle, fault)."""
         if self.q is None or self.q_desired is None:
             return None
         tau = self.tau if tau_sent is None else np.asarray(tau_sent, dtype=float)
+        tau = np.zeros(N_JOINTS) if tau is None else tau
         return WamState(stamp_ns=self.stamp_ns, q=self.q, qd=self.qd, tau=tau, q_desired=self.q_desired,
                         tracking_error=self.q_desired - self.q)
 
-    def wam_status(self) -> WamStatus:
-        return WamStatus(stamp_ns=self.stamp_ns, state=self.state, reason=self.reason, counters=self.counters)
+    def wam_status(self, extra_counters: dict[str, int] | None = None) -> WamStatus:
+        """WamStatus of this tick; extra_counters (the node's, e.g. decode errors per key) join the core's."""
+        counters = self.counters if not extra_counters else {**self.counters, **extra_counters}
+        return WamStatus(stamp_ns=self.stamp_ns, state=self.state, reason=self.reason, counters=counters)
 
 
 @dataclass
@@ -105,6 +135,17 @@ class _Entry:
     seq: int
     recheck: bool  #: its splice was checked against a predicted hold: check again when it starts
     started: bool = False
+
+
+@dataclass
+class _Pending:
+    """A trajectory past its cheap checks whose torque check is under way (possibly over several ticks)."""
+
+    traj: JointTrajectory
+    seq: int
+    from_ns: int  #: its splice time when the check began; it is checked from here on
+    began_ns: int  #: the tick at which the check began
+    work: TorqueWork
 
 
 @dataclass
@@ -161,53 +202,236 @@ class DriverCore:
         self._q = np.zeros(N_JOINTS)
         self._qd = np.zeros(N_JOINTS)
         self._last_tick_ns: int | None = None
+        self._queue: deque[JointTrajectory] = deque()
+        self._pending: _Pending | None = None
+        self._epoch: int | None = None
+        self._epoch_brake_until_ns: int | None = None
+        self._backwards_run = 0
+        self._missing: tuple[str, ...] = ()
+        self._last_accepted_seq: int | None = None
 
     # ---- inputs --------------------------------------------------------------------------------------
-    def on_state(self, stamp_ns: int, q: ArrayLike, qd: ArrayLike) -> bool:
-        """Take a measured state (stamp_ns [ns], q [rad], qd [rad/s]); False (and counted) if refused."""
-        self._counters["states"] += 1
+    def on_state(self, stamp_ns: int, q: ArrayLike, qd: ArrayLike, epoch: int | None = None) -> bool:
+        """Take a measured state (stamp_ns [ns], q [rad], qd [rad/s], the world's epoch if it has one).
+
+        False (and counted) if refused: malformed, or older than the last state of the same epoch (dropped;
+        `backwards_states_fault` in a row are a fault). A new epoch resets the time base and brakes.
+        """
+        c = self._counters
+        c["states"] += 1
         q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
         if (isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer)
                 or q.shape != (N_JOINTS,) or qd.shape != (N_JOINTS,)
                 or not (np.isfinite(q).all() and np.isfinite(qd).all())
-                or (self._state_stamp_ns is not None and stamp_ns < self._state_stamp_ns)):
-            self._counters["states_refused"] += 1
+                or (epoch is not None and (isinstance(epoch, bool) or not isinstance(epoch, int | np.integer)))):
+            c["states_refused"] += 1
             return False
+        if epoch is not None and self._epoch is not None and int(epoch) != self._epoch:
+            self._new_epoch(int(epoch), int(stamp_ns))
+        elif self._state_stamp_ns is not None and stamp_ns < self._state_stamp_ns:
+            c["states_refused"] += 1
+            c["states_backwards"] += 1
+            self._backwards_run += 1
+            if self._backwards_run >= self.config.backwards_states_fault and self._fault is None:
+                self._set_fault("fault_time", f"time went backwards: {self._backwards_run} arm states in a row "
+                                              f"older than the one at {self._state_stamp_ns} ns")
+            return False
+        if epoch is not None:
+            self._epoch = int(epoch)
+        self._backwards_run = 0
         self._state_stamp_ns = int(stamp_ns)
         self._q, self._qd = q.copy(), qd.copy()
         return True
 
+    def set_missing_peers(self, peers: Iterable[str]) -> None:
+        """The services the arm's motion depends on that are not on the bus now (empty: all are there).
+
+        While any is missing tick() brakes; when all are back, the core holds at the measured position."""
+        missing = tuple(sorted(set(peers)))
+        if missing and not self._missing:
+            self._counters["peer_losses"] += 1
+        self._missing = missing
+
+    @property
+    def missing_peers(self) -> tuple[str, ...]:
+        return self._missing
+
+    def _new_epoch(self, epoch: int, stamp_ns: int) -> None:
+        """A new epoch of the world: its clock starts again. Forget the old time base, brake, then hold."""
+        c = self._counters
+        c["epochs"] += 1
+        c["dropped_epoch"] += len(self._queue) + (self._pending is not None)
+        self._queue.clear()
+        self._pending = None
+        self._entries.clear()
+        self._hold = None
+        self._last_tick_ns = None
+        self._state_stamp_ns = None
+        self._backwards_run = 0
+        self._last_accepted_seq = None
+        self._epoch = epoch
+        self._epoch_brake_until_ns = stamp_ns + self.config.epoch_brake_ns
+        if self._fault is not None and self._fault_kind in EPOCH_CLEARS:
+            self._fault = None
+        self._refusal = None
+
     def on_trajectory(self, msg: JointTrajectory, now_ns: int) -> Verdict:
-        """Check a trajectory and, if it passes, splice it into the plan from max(its start, now_ns)."""
+        """Check a trajectory at once, in full, and, if it passes, splice it into the plan from max(its start,
+        now_ns). For in-process callers; the node uses `submit` and `take_in`."""
         now_ns = operator.index(now_ns)
         self._counters["trajectories"] += 1
+        verdict, pending = self._begin(msg, now_ns)
+        if verdict is not None:
+            return verdict
+        verdict, _ = self._continue(pending, now_ns, None)
+        assert verdict is not None  # an unlimited check always ends
+        return verdict
+
+    def submit(self, msg: JointTrajectory) -> list[int | None]:
+        """Queue a trajectory from the bus for `take_in`; returns the seqs of the older ones dropped for it."""
+        self._counters["trajectories"] += 1
+        self._queue.append(msg)
+        dropped = []
+        while len(self._queue) > self.config.queue_length:
+            dropped.append(getattr(self._queue.popleft(), "seq", None))
+            self._counters["dropped_superseded"] += 1
+        return dropped
+
+    def count_superseded(self, n: int) -> None:
+        """Count n trajectories that a node dropped before they reached `submit` (superseded, as there)."""
+        self._counters["trajectories"] += n
+        self._counters["dropped_superseded"] += n
+
+    def take_in(self, now_ns: int, up_to_seq: int | None = None, limited: bool = True) -> list[Verdict]:
+        """Check the queued trajectories, oldest first, at tick now_ns: the verdicts of those decided.
+
+        up_to_seq: only those with seq <= it (a lockstep barrier: later ones wait for the tick that names them).
+        limited: spend at most `check_budget_per_tick` of work; an unfinished check goes on at the next call.
+        """
+        now_ns = operator.index(now_ns)
+        budget = self.config.check_budget_per_tick if limited else None
+        verdicts: list[Verdict] = []
+        while budget is None or budget > 0:
+            if self._pending is None:
+                msg = self._pop_queued(up_to_seq)
+                if msg is None:
+                    break
+                verdict, pending = self._begin(msg, now_ns)
+                if budget is not None:
+                    budget -= self.config.check_base_cost
+                if verdict is not None:
+                    verdicts.append(verdict)
+                    continue
+                self._pending = pending
+                if budget is not None and budget <= 0:
+                    break
+            verdict, used = self._continue(self._pending, now_ns, budget)
+            if budget is not None:
+                budget -= used
+            if verdict is None:
+                self._counters["checks_deferred"] += 1
+                break
+            verdicts.append(verdict)
+        return verdicts
+
+    @property
+    def queued(self) -> int:
+        """Trajectories waiting to be checked, the one under check included."""
+        return len(self._queue) + (self._pending is not None)
+
+    @property
+    def last_accepted_seq(self) -> int | None:
+        """Seq of the trajectory accepted last (this epoch), None before the first: a lockstep barrier is
+        released only by an accepted trajectory."""
+        return self._last_accepted_seq
+
+    def _pop_queued(self, up_to_seq: int | None) -> JointTrajectory | None:
+        for i, msg in enumerate(self._queue):
+            seq = getattr(msg, "seq", None)
+            if up_to_seq is None or not isinstance(seq, int) or seq <= up_to_seq:
+                del self._queue[i]
+                return msg
+        return None
+
+    def _begin(self, msg: JointTrajectory, now_ns: int) -> tuple[Verdict | None, _Pending | None]:
+        """The cheap checks, then the exact position and speed extrema: a refusal, or the torque check to run."""
         reason = malformed_reason(msg)
         if reason is not None:
-            return self._refuse("malformed", None, f"malformed: {reason}")
+            return self._refuse("malformed", None, f"malformed: {reason}"), None
+        seq = msg.seq
+        reason = self.checker.bounds(msg)
+        if reason is not None:
+            return self._refuse("bounds", seq, reason), None
+        refusal = self._join_refusal(msg, now_ns)
+        if refusal is not None:
+            return refusal, None
+        t_s = max(msg.segments[0].t0_ns, now_ns)
+        reason = self.checker.check_kinematics(msg, t_s)
+        if reason is not None:
+            return self._refuse("limits", seq, reason), None
+        return None, _Pending(msg, seq, t_s, now_ns, self.checker.torque_work(msg, t_s, now_ns))
+
+    def _join_refusal(self, msg: JointTrajectory, now_ns: int) -> Verdict | None:
+        """Whether the trajectory can be joined to the plan at now_ns: a refusal (fault, brakes, no state,
+        late, jump at the splice), or None."""
         seq = msg.seq
         if self._fault is not None:
             return self._refuse("fault", seq, f"driver in fault ({self._fault}): reset first")
+        braked = self._braked_reason(now_ns)
+        if braked is not None:
+            return self._refuse("braked", seq, braked)
         if self._state_stamp_ns is None:
             return self._refuse("no_state", seq, "no arm state yet: nothing to join the trajectory to")
         t0_ns, end_ns = time_span_ns(msg)
         if end_ns < now_ns:
             return self._refuse("late", seq, f"ended {(now_ns - end_ns) / 1e6:.1f} ms before now")
         t_s = max(t0_ns, now_ns)
-        q_ref, qd_ref, predicted, what = self._reference_at(t_s, now_ns)
+        q_ref, qd_ref, _, what = self._reference_at(t_s, now_ns)
         q_new, qd_new, _ = evaluate(msg, t_s)
         jump = self._splice_jump(q_new, qd_new, q_ref, qd_ref)
         if jump is not None:
             return self._refuse("splice", seq, f"jump at its start {(t_s - t0_ns) / 1e9:.3f} s: {jump} vs {what}")
-        limit = self.checker.check(msg, t_s)
-        if limit is not None:
-            kind, reason = limit
-            return self._refuse(kind, seq, reason)
+        return None
+
+    def _continue(self, p: _Pending, now_ns: int, budget: int | None) -> tuple[Verdict | None, int]:
+        """Run p's torque check for up to `budget` rows: (its verdict if decided, rows used)."""
+        before = p.work.cursor
+        reason = p.work.run(budget)
+        used = p.work.cursor - before
+        if reason is not None:
+            self._pending = None
+            return self._refuse("torque", p.seq, reason), used
+        if not p.work.done:
+            self._pending = p
+            return None, used
+        self._pending = None
+        return self._admit(p, now_ns), used
+
+    def _admit(self, p: _Pending, now_ns: int) -> Verdict:
+        """Splice a fully checked trajectory into the plan at max(its start, now_ns). If ticks passed while it
+        was checked, the cheap checks are repeated at now (the limit checks, from p.from_ns on, cover it)."""
+        msg, seq = p.traj, p.seq
+        if now_ns != p.began_ns:
+            refusal = self._join_refusal(msg, now_ns)
+            if refusal is not None:
+                return refusal
+        t0_ns, end_ns = time_span_ns(msg)
+        t_s = max(t0_ns, now_ns)
+        _, _, predicted, _ = self._reference_at(t_s, now_ns)
         self._entries = [e for e in self._entries if e.from_ns < t_s]
         self._entries.append(_Entry(msg, t_s, end_ns, seq, recheck=predicted))
         self._counters["accepted"] += 1
         self._refusal = None
+        self._last_accepted_seq = seq
         return Verdict(True, f"accepted trajectory {seq} from t = {t_s} ns (its {(t_s - t0_ns) / 1e9:.3f} s) "
                              f"to {end_ns} ns", seq)
+
+    def _braked_reason(self, now_ns: int) -> str | None:
+        if self._missing:
+            return f"brakes on: {', '.join(self._missing)} not on the bus"
+        if self._epoch_brake_until_ns is not None and now_ns < self._epoch_brake_until_ns:
+            return f"brakes on: a new epoch {self._epoch} of the world began"
+        return None
 
     def reset(self) -> None:
         """Leave a fault (or restart after the clock was reset): drop the plan and the last state.
@@ -222,6 +446,10 @@ class DriverCore:
         self._hold = None
         self._last_tick_ns = None
         self._state_stamp_ns = None
+        self._queue.clear()
+        self._pending = None
+        self._backwards_run = 0
+        self._last_accepted_seq = None
 
     # ---- the control tick ----------------------------------------------------------------------------
     def tick(self, now_ns: int) -> Command:
@@ -246,6 +474,10 @@ class DriverCore:
         if reason is not None:
             self._set_fault("fault_state_limits", reason)
             return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
+        braked = self._braked_reason(now_ns)
+        if braked is not None:
+            return self._brake(now_ns, braked)
+        self._epoch_brake_until_ns = None
 
         sample, entry = self._desired(now_ns)
         q_d, qd_d, qdd_d = sample
@@ -288,6 +520,9 @@ class DriverCore:
             return "fault", f"fault: {self._fault}"
         if self._state_stamp_ns is None or self._last_tick_ns is None:
             return "idle", "waiting for the first arm state and tick"
+        braked = self._braked_reason(self._last_tick_ns)
+        if braked is not None:
+            return "braked", braked
         if self._hold is not None:
             return "holding", self._hold.reason
         if self._entries:
@@ -410,9 +645,23 @@ class DriverCore:
         self._fault_kind = counter
         self._entries.clear()
         self._hold = None
+        self._pending = None
 
     def _with_refusal(self, reason: str) -> str:
         return _truncate(reason if self._refusal is None else f"{reason}; last: {self._refusal}")
+
+    def _brake(self, now_ns: int, reason: str) -> Command:
+        """A tick on the brakes: no torque, the plan dropped (a hold at the measured position follows)."""
+        c = self._counters
+        c["braked_ticks"] += 1
+        self._entries.clear()
+        self._hold = None
+        if self._pending is not None:
+            self._refuse("braked", self._pending.seq, reason)
+            self._pending = None
+        q = self._q.copy()
+        return Command(now_ns, None, "braked", self._with_refusal(reason), dict(c), q, self._qd.copy(),
+                       q.copy(), np.zeros(N_JOINTS))
 
     def _no_torque(self, now_ns: int, state: str, reason: str) -> Command:
         has_state = self._state_stamp_ns is not None

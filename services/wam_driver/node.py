@@ -1,29 +1,79 @@
 """The wam_driver process: the driver core between the planner's trajectories and an arm backend.
 
 Loop: wait for the arm's next state (the backend is clocked by the arm), take in the trajectories that
-arrived, tick the core, write its torque, publish WamState every tick and WamStatus at 10 Hz and on every
-change. If no state comes for `state_timeout_ns` of wall time (realtime), the core is ticked at the
-extrapolated time, its state watchdog trips, and no torque is sent; when states come back (a stall, not a
-dead simulator) the core is reset and holds where the arm is. Other faults latch until a restart. When the
-backend names a trajectory that must be in force before a state is answered (`Backend.command_barrier`: a
-lockstep simulation does, a real arm never), the loop waits for it and takes in no later one yet.
+arrived, tick the core, write its torque (or engage the brakes), publish WamState every tick and WamStatus
+at 10 Hz and on every change.
+
+- Trajectories: the bus thread keeps only the newest `queue_length` payloads (undecoded: a flood costs no
+  decoding); the loop decodes them into the core's queue, of the same length, and each tick the core
+  checks them within `check_budget_per_tick`, so a flood cannot stall the loop. When the backend
+  names a trajectory that must be in force before a state is answered (`Backend.command_barrier`: a
+  lockstep simulation does, a real arm never), the loop takes in those up to it, without the budget, and
+  waits until that trajectory is *accepted*: a refused or undecodable one is not the planner's answer
+  (a refused seq is remembered, REFUSED_SEQS_KEPT of them, until a new epoch or a planner's return, and a
+  tick that names one is answered at once, on the hold or the brakes).
+- Peers: a liveliness subscriber on tt/alive/* tells which of `required_peers` are on the bus; while one
+  is missing the core brakes (logged once per change, counted, named in WamStatus). In lockstep the first
+  tick waits (up to PEER_WAIT_S) for them instead, so that a run does not depend on who joined first.
+- States: the core judges each (a new epoch, a stamp going back); a dropped state is not answered in
+  realtime and answered on the brakes in lockstep. If no state comes for `state_timeout_ns` of wall time
+  (realtime), the core is ticked at the extrapolated time, its state watchdog trips, and no torque is
+  sent; when states come back (a stall, not a dead simulator) the core is reset and holds where the arm is.
+- WamStatus counters: the core's, plus the decode errors of the driver's subscriptions (per key) and the
+  trajectory payloads received (`tt_planner_trajectory_in`): each of those was decoded and judged, or a
+  decode error, or dropped undecoded because newer ones came (`dropped_superseded`); in realtime also
+  `loop_max_us`, the longest tick's work (state read to answer sent), and `loop_overruns`, the ticks whose
+  work took longer than a control period.
+- A backend that refuses to open (the lab without an arm) is reported as a WamStatus fault naming what is
+  missing before the process exits with a one-line error.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
 
 from interfaces import keys
-from interfaces.messages import JointTrajectory
+from interfaces.codec import DecodeError
+from interfaces.messages import JointTrajectory, WamStatus
 from runtime.deployment import build
-from runtime.service import Service, run_node
+from runtime.service import LivelinessWatch, Service, counter_name, run_node
 from services.wam_driver.backends import BackendError, create_backend
 from services.wam_driver.config import DriverConfig
-from services.wam_driver.core import DriverCore
+from services.wam_driver.core import REASON_MAX_BYTES, DriverCore, Verdict
 
 STATUS_PERIOD_TICKS = 50  # 10 Hz at 500 Hz
+#: Lockstep: wall time the first tick waits for the required peers' tokens before it brakes instead [s].
+PEER_WAIT_S = 10.0
+#: Lockstep: with no tick coming, the loop looks at the peers' tokens this often [s] (wall), so that a lost
+#: sim_bridge, which sends no more ticks, is still named in a WamStatus.
+PEER_POLL_S = 0.05
+#: Lockstep: wall time to wait for the trajectory a barrier names [s] (sim_bridge gives up on the driver
+#: after its own answer_timeout_s and steps on without it).
+BARRIER_WAIT_S = 30.0
+#: Lockstep: refused trajectory seqs remembered (the newest), so that a tick naming one is answered at once.
+REFUSED_SEQS_KEPT = 256
+#: Realtime: trajectory payloads decoded per tick at most (~0.2 ms each); the newest wait in the inbox.
+DECODES_PER_TICK = 1
+#: The keys the driver subscribes to: their decode errors go into WamStatus.
+DECODE_KEYS = (keys.PLANNER_TRAJECTORY, keys.SIM_WAM_STATE, keys.SIM_LOCKSTEP_TICK)
+#: A backend that did not open: its fault status is repeated this long before the process exits [s], so
+#: that a subscriber that is still connecting sees it.
+OPEN_FAULT_LINGER_S = 1.0
+
+
+class PeerWatch(LivelinessWatch):
+    """Which of the required services hold their liveliness token (runtime's LivelinessWatch)."""
+
+    def __init__(self, service: Service, required: tuple[str, ...]) -> None:
+        self.required = required
+        super().__init__(service.session, service)
+
+    def missing(self) -> tuple[str, ...]:
+        present = self.present()
+        return tuple(p for p in self.required if self.watching and p not in present)
 
 
 class DriverNode:
@@ -33,49 +83,186 @@ class DriverNode:
         self.lockstep = lockstep
         self.core = DriverCore(config)
         self.backend = create_backend(config, service=service, lockstep=lockstep)
-        self._trajectories: deque[JointTrajectory] = deque()  # received, not yet taken in (seq order)
-        self._received_seq = -1
-        self._received = threading.Condition()
+        # payloads received, not yet decoded and handed to the core; the newest queue_length (older: superseded)
+        self._inbox: deque[bytes] = deque()
+        self._arrived = threading.Condition()
+        self._inbox_dropped = 0
         self._pub_state = service.publisher(keys.WAM_STATE)
         self._pub_status = service.publisher(keys.WAM_STATUS, block=True)
-        service.subscribe(keys.PLANNER_TRAJECTORY, self._on_trajectory)
+        self._decode_counters = (counter_name(keys.PLANNER_TRAJECTORY, "in"),
+                                 *(counter_name(k, "decode_errors") for k in DECODE_KEYS))
+        self._peers: PeerWatch | None = None
+        self._loop_max_us = 0
+        self._missing: tuple[str, ...] = ()
+        self._trajectory_decode_errors = counter_name(keys.PLANNER_TRAJECTORY, "decode_errors")
+        #: lockstep: trajectory seqs refused (this epoch, this planner), the newest REFUSED_SEQS_KEPT; a dict
+        #: for its order
+        self._refused_seqs: dict[int, None] = {}
+        service.subscribe_payloads(keys.PLANNER_TRAJECTORY, self._on_trajectory_payload)
 
-    def _on_trajectory(self, _key: str, msg: JointTrajectory) -> None:
-        with self._received:
-            self._trajectories.append(msg)
-            self._received_seq = max(self._received_seq, msg.seq)
-            self._received.notify_all()
+    # ---- trajectories --------------------------------------------------------------------------------
+    def _on_trajectory_payload(self, _key: str, payload: bytes) -> None:
+        """The bus thread only keeps the newest payloads: a flood costs no decoding (~0.2 ms each, under the
+        GIL the control loop needs); the loop decodes the few that are left."""
+        with self._arrived:
+            self._inbox.append(payload)
+            while len(self._inbox) > self.config.queue_length:
+                self._inbox.popleft()
+                self._inbox_dropped += 1
+            self._arrived.notify_all()
 
-    def _take_trajectories(self, up_to_seq: int | None) -> list[JointTrajectory]:
-        """The trajectories received and not yet taken in; with a barrier, only those up to its seq: a
-        trajectory the planner made from a frame set that is not due yet waits for the tick that names it,
-        exactly as the in-process harness hands it over (runtime/lockstep.py)."""
-        with self._received:
-            taken = []
-            while self._trajectories and (up_to_seq is None or self._trajectories[0].seq <= up_to_seq):
-                taken.append(self._trajectories.popleft())
-            return taken
+    def _hand_over(self, limit: int | None) -> None:
+        """Decode what arrived, oldest first, at most `limit` payloads (the rest wait for the next tick), into
+        the core's queue; decode errors are counted per key and logged, rate-limited."""
+        with self._arrived:
+            n = len(self._inbox) if limit is None else min(limit, len(self._inbox))
+            arrived = [self._inbox.popleft() for _ in range(n)]
+            dropped, self._inbox_dropped = self._inbox_dropped, 0
+        if dropped:
+            self.core.count_superseded(dropped)
+            self.service.warning_limited("trajectory_dropped", "trajectories dropped: newer ones superseded them",
+                                         count=dropped)
+        for payload in arrived:
+            try:
+                msg = keys.decode(keys.PLANNER_TRAJECTORY, payload)
+            except DecodeError as exc:
+                self.service.count(self._trajectory_decode_errors)
+                self.service.warning_limited(self._trajectory_decode_errors, "dropped a malformed message",
+                                             key=keys.PLANNER_TRAJECTORY, reason=exc.reason)
+                continue
+            assert isinstance(msg, JointTrajectory)
+            for seq in self.core.submit(msg):
+                self.service.warning_limited("trajectory_dropped", "trajectory dropped: newer ones superseded it",
+                                             seq=seq)
 
-    def _wait_for_trajectory(self, seq: int, timeout_s: float = 30.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self._received:
-            while self._received_seq < seq:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self.service.stopping.is_set():
-                    return False
-                self._received.wait(min(remaining, 0.1))
-        return True
+    def _take_in(self, now_ns: int, up_to_seq: int | None) -> list[Verdict]:
+        self._hand_over(None if up_to_seq is not None else DECODES_PER_TICK)
+        verdicts = self.core.take_in(now_ns, up_to_seq, limited=up_to_seq is None)
+        for v in verdicts:
+            if not v.accepted:
+                kind = v.reason.split(":", 1)[0] if v.seq is None else "trajectory_refused"
+                self.service.warning_limited(kind, "trajectory refused", seq=v.seq, reason=v.reason)
+        return verdicts
 
+    def _wait_for_accepted(self, seq: int, now_ns: int) -> bool:
+        """Lockstep: take in the trajectories up to `seq` until `seq` itself is accepted. No wait while the
+        core cannot accept any (fault, brakes): its answer then is the brakes. A refused `seq` is
+        remembered: it will never be accepted, so every tick that names it is answered at once (a wait per
+        tick would stall lockstep until sim_bridge gives up on the driver)."""
+        deadline = time.monotonic() + BARRIER_WAIT_S
+        while True:
+            for v in self._take_in(now_ns, seq):
+                if v.seq is not None and not v.accepted:
+                    self._remember_refused(v.seq)
+            if self.core.last_accepted_seq == seq:
+                return True
+            if self.core.fault_kind is not None or self.core.missing_peers:
+                return False
+            if seq in self._refused_seqs:
+                self.service.count("barrier_refused")
+                return False
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or self.service.stopping.is_set():
+                self.service.count("barrier_not_accepted")
+                self.service.warning_limited("barrier", "lockstep: the trajectory the tick names was not accepted; "
+                                                        "answering without it", seq=seq)
+                return False
+            with self._arrived:
+                if not self._inbox:
+                    self._arrived.wait(min(remaining, 0.1))
+
+    def _remember_refused(self, seq: int) -> None:
+        self._refused_seqs[seq] = None
+        while len(self._refused_seqs) > REFUSED_SEQS_KEPT:
+            del self._refused_seqs[next(iter(self._refused_seqs))]
+
+    # ---- peers ---------------------------------------------------------------------------------------
+    def _update_peers(self, first_tick: bool) -> None:
+        peers = self._peers
+        assert peers is not None
+        missing = peers.missing()
+        if missing and first_tick and self.lockstep:  # do not brake for who has not joined yet: wait for them
+            deadline = time.monotonic() + PEER_WAIT_S
+            while missing and time.monotonic() < deadline and not self.service.stopping.is_set():
+                peers.changed.wait(0.05)
+                peers.changed.clear()
+                missing = peers.missing()
+        if missing != self._missing:
+            gone = sorted(set(missing) - set(self._missing))
+            back = sorted(set(self._missing) - set(missing))
+            if gone:
+                self.service.warning("brakes on: required services not on the bus", missing=",".join(missing))
+            if back and not missing:
+                self.service.info("every required service is back: holding where the arm is", back=",".join(back))
+            if "planner" in back:  # a restarted planner numbers its trajectories anew
+                self._refused_seqs.clear()
+            self._missing = missing
+        self.core.set_missing_peers(missing)
+
+    def _peers_between_ticks(self, last_stamp_ns: int | None) -> None:
+        """Lockstep, no tick to answer: when a required peer went or came back meanwhile, take it in and say
+        so in a WamStatus stamped with the last tick's time. Without this a dead sim_bridge, which sends no
+        ticks, would be named by no one on the driver's side."""
+        peers = self._peers
+        assert peers is not None
+        if not peers.changed.is_set():
+            return
+        peers.changed.clear()
+        if peers.missing() == self._missing:
+            return
+        self._update_peers(False)
+        status = self.core.status(0 if last_stamp_ns is None else last_stamp_ns)
+        self._pub_status.put(dataclasses.replace(status, counters={**status.counters, **self._extra_counters()}))
+        self.service.info("state", state=status.state, reason=status.reason)
+
+    # ---- status --------------------------------------------------------------------------------------
+    def _time_tick(self, work_ns: int) -> None:
+        """Realtime: the longest tick's work and the ticks whose work took longer than a control period."""
+        self._loop_max_us = max(self._loop_max_us, work_ns // 1000)
+        if work_ns > self.config.control_period_ns:
+            self.service.count("loop_overruns")
+
+    def _extra_counters(self) -> dict[str, int]:
+        counters = self.service.counters()
+        extra = {name: counters.get(name, 0) for name in self._decode_counters}
+        extra["loop_overruns"] = counters.get("loop_overruns", 0)
+        extra["loop_max_us"] = self._loop_max_us
+        return extra
+
+    def _publish_backend_fault(self, what: str, exc: BackendError) -> None:
+        """The backend did not open or faulted (a silent puck, E-stop): say so on the bus (state fault, the
+        reason) for a while before the process exits, so that the operator's tools see why."""
+        reason = f"backend {self.backend.name} {what}: {exc}"
+        reason = reason.encode()[:REASON_MAX_BYTES].decode(errors="ignore")
+        deadline = time.monotonic() + OPEN_FAULT_LINGER_S
+        while True:
+            self._pub_status.put(WamStatus(stamp_ns=time.time_ns(), state="fault", reason=reason,
+                                           counters={**self.core.counters, **self._extra_counters()}))
+            if time.monotonic() >= deadline or self.service.stopping.is_set():
+                return
+            time.sleep(0.1)
+
+    # ---- the loop ------------------------------------------------------------------------------------
     def run(self) -> None:
         backend, core, service = self.backend, self.core, self.service
-        backend.open()
+        try:
+            backend.open()
+        except BackendError as exc:
+            self._publish_backend_fault("did not open", exc)
+            raise
         backend.activate()
-        service.ready(backend=backend.name, mode="lockstep" if self.lockstep else "realtime")
-        timeout_s = 5.0 if self.lockstep else self.config.state_timeout_ns / 1e9
+        self._peers = PeerWatch(service, self.config.required_peers)
+        self._missing = self._peers.missing()
+        core.set_missing_peers(self._missing)  # the brakes are on until they are there
+        service.ready(backend=backend.name, mode="lockstep" if self.lockstep else "realtime",
+                      required_peers=",".join(self.config.required_peers) or "none")
+        timeout_s = PEER_POLL_S if self.lockstep else self.config.state_timeout_ns / 1e9
         last_stamp, last_wall, ticks, last_state = None, time.monotonic_ns(), 0, ""
+        first_tick, last_epoch = True, None
         try:
             while not service.stopping.is_set():
                 fresh = backend.wait_for_state(timeout_s)
+                work_started = time.perf_counter_ns()
                 barrier: int | None = None
                 if fresh:
                     if core.fault_kind == "fault_state_timeout":
@@ -84,27 +271,48 @@ class DriverNode:
                         service.count("stale_state_recoveries")
                         service.warning("arm state is back after a stall: holding")
                     reading = backend.read()
+                    epoch = backend.epoch()
+                    taken = core.on_state(reading.stamp_ns, reading.q, reading.qd, epoch)
+                    if taken and epoch != last_epoch:
+                        if last_epoch is not None:
+                            service.warning("a new epoch of the world: brakes, then holding", epoch=epoch)
+                            self._refused_seqs.clear()
+                        last_epoch = epoch
+                    if not taken and core.fault_kind is None:
+                        service.warning_limited("state_dropped", "arm state dropped (malformed, or older than the "
+                                                "last one)", stamp_ns=reading.stamp_ns)
+                        if self.lockstep:
+                            backend.brake()  # lockstep waits for an answer to every tick
+                        continue
                     last_stamp, last_wall = reading.stamp_ns, time.monotonic_ns()
-                    core.on_state(reading.stamp_ns, reading.q, reading.qd)
                     now_ns = reading.stamp_ns
+                    self._update_peers(first_tick)
+                    first_tick = False
                     barrier = backend.command_barrier()
-                    if barrier is not None and not self._wait_for_trajectory(barrier):
-                        service.warning("lockstep: trajectory never arrived", seq=barrier)
-                elif last_stamp is None or self.lockstep:
+                    if barrier is not None:
+                        if barrier >= 0:
+                            self._wait_for_accepted(barrier, now_ns)
+                        else:
+                            self._take_in(now_ns, barrier)
+                elif self.lockstep:
+                    self._peers_between_ticks(last_stamp)
+                    continue  # nothing to answer
+                elif last_stamp is None:
                     continue  # nothing to answer
                 else:  # realtime and the arm went silent: let the state watchdog judge at the wall-clock time
                     now_ns = last_stamp + time.monotonic_ns() - last_wall
-                for msg in self._take_trajectories(barrier):
-                    verdict = core.on_trajectory(msg, now_ns)
-                    if not verdict.accepted:
-                        service.warning("trajectory refused", seq=msg.seq, reason=verdict.reason)
+                    self._update_peers(False)
+                if barrier is None:
+                    self._take_in(now_ns, None)
                 command = core.tick(now_ns)
                 sent = None
                 if fresh:
                     if command.tau is not None:
                         sent = backend.write(command.tau)
                     else:
-                        backend.brake()  # answer the tick: nothing to command, the arm holds on its brakes
+                        backend.brake()  # nothing to command (idle, braked, fault): the arm holds on its brakes
+                    if barrier is None:  # realtime: the tick's work, state read to answer sent
+                        self._time_tick(time.perf_counter_ns() - work_started)
                 state_msg = command.wam_state(sent)
                 if state_msg is not None:
                     self._pub_state.put(state_msg)
@@ -112,9 +320,14 @@ class DriverNode:
                 if command.state != last_state or ticks % STATUS_PERIOD_TICKS == 0:
                     if command.state != last_state:
                         service.info("state", state=command.state, reason=command.reason)
-                    self._pub_status.put(command.wam_status())
+                    self._pub_status.put(command.wam_status(self._extra_counters()))
                     last_state = command.state
+        except BackendError as exc:
+            backend.close()  # idle the arm first, then tell
+            self._publish_backend_fault("faulted", exc)
+            raise
         finally:
+            self._peers.close()
             backend.close()
 
 

@@ -6,8 +6,10 @@
 - `TrajectoryChecker`: the part of a trajectory that will run must stay inside the joint limits less a
   margin and within qd_max (both exact: `interfaces.trajectory.quintic_extrema`, the extremes of each
   quintic from the roots of its derivative, as the planner checks them), and its feed-forward torque
-  (`services.arm_model.quintic_feedforward_torque`: RNEA + joint damping) must stay within tau_max
-  (sampled).
+  (`services.arm_model.feedforward_torque`: RNEA + joint damping) must stay within tau_max at every control
+  tick it would be executed at (the driver commands only at ticks; `TorqueWork`, resumable so that the
+  cost can be spread over ticks). `bounds`: no longer than `max_trajectory_s`, at most
+  `max_trajectory_segments` segments, so that the exact check has a bounded cost.
 - `clamp_torque`: whatever the controller computes, the torque sent is within tau_max.
 - `state_fault`: a measured state far outside the limits (a sensor fault, a collision, a runaway) is a
   fault, as the WAM's own safety module treats a velocity fault.
@@ -20,8 +22,8 @@ import operator
 import numpy as np
 
 from interfaces.messages import CONTIGUITY_NS, MAX_SEGMENT_S, MAX_SEGMENTS, N_JOINTS, JointTrajectory, TrajectorySegment
-from interfaces.trajectory import quintic_extrema, sample_times_s
-from services.arm_model import ArmModel, quintic_feedforward_torque
+from interfaces.trajectory import quintic_extrema
+from services.arm_model import ArmModel, feedforward_torque
 from services.wam_driver.config import DriverConfig
 
 #: Rounding allowance of the limit checks [rad, rad/s]: a plan that ends exactly on a limit is not refused
@@ -80,21 +82,26 @@ class TrajectoryChecker:
         self.qd_max = arm.qd_max.copy()
         self.tau_limit = arm.tau_max * config.tau_ff_fraction
         self.tau_fraction = config.tau_ff_fraction
-        self.dt_s = config.torque_check_dt_s
-        self.max_samples = config.torque_check_max_samples
+        self.period_ns = config.control_period_ns
+        self.max_segments = config.max_trajectory_segments
+        self.max_duration_ns = round(config.max_trajectory_s * 1e9)
 
-    def check(self, traj: JointTrajectory, from_ns: int) -> tuple[str, str] | None:
+    def check(self, traj: JointTrajectory, from_ns: int, tick_ns: int | None = None) -> tuple[str, str] | None:
         """(kind, reason) if the part of `traj` from `from_ns` on breaks a limit, else None.
 
-        kind is 'limits' (joint position or speed) or 'torque'. `traj` must be well formed.
+        kind is 'limits' (joint position or speed) or 'torque'; the torques are checked at the control ticks
+        on the grid of tick_ns (default: a tick at from_ns). `traj` must be well formed.
         """
         from_ns = operator.index(from_ns)
-        t_start = traj.segments[0].t0_ns
-        reason = self._check_kinematics(traj, from_ns, t_start)
+        reason = self.check_kinematics(traj, from_ns)
         if reason is not None:
             return "limits", reason
-        reason = self._check_torques(traj, from_ns, t_start)
+        reason = self.torque_work(traj, from_ns, from_ns if tick_ns is None else tick_ns).run(None)
         return None if reason is None else ("torque", reason)
+
+    def check_kinematics(self, traj: JointTrajectory, from_ns: int) -> str | None:
+        """Why the part of `traj` from from_ns on leaves the joint limits (less the margin) or qd_max, or None."""
+        return self._check_kinematics(traj, operator.index(from_ns), traj.segments[0].t0_ns)
 
     def _check_kinematics(self, traj: JointTrajectory, from_ns: int, t_start: int) -> str | None:
         """Joint positions and speeds of the part that runs, from their exact extrema (all segments at once)."""
@@ -124,30 +131,90 @@ class TrajectoryChecker:
                         f"its speed limit {self.qd_max[j]} rad/s")
         return None
 
-    def sample_times(self, traj: JointTrajectory, from_ns: int) -> list[tuple[int, np.ndarray]]:
-        """(segment index, local times [s]) at which the torque check evaluates the trajectory.
-
-        At most dt_s apart, sparser if the part that runs would need more than max_samples.
-        """
-        spans = [(i, s) for i, seg in enumerate(traj.segments) if (s := _span(seg, from_ns)) is not None]
-        total = sum(tb - ta for _, (ta, tb) in spans)
-        dt = max(self.dt_s, total / self.max_samples)
-        return [(i, sample_times_s(ta, tb, dt)) for i, (ta, tb) in spans]
-
-    def _check_torques(self, traj: JointTrajectory, from_ns: int, t_start: int) -> str | None:
-        """Feed-forward torque of the part that runs, at the sample times, within tau_limit."""
-        for i, t in self.sample_times(traj, from_ns):
-            seg = traj.segments[i]
-            tau = quintic_feedforward_torque(self.arm, seg.coeffs, t, self._pool)
-            over = np.abs(tau) > self.tau_limit
-            if over.any():
-                k = int(np.argmax(over.any(axis=1)))
-                j = int(np.argmax(np.abs(tau[k]) / self.tau_limit))
-                at = (seg.t0_ns - t_start) / 1e9 + t[k]
-                share = "" if self.tau_fraction == 1.0 else f" ({self.tau_fraction:g} of {self.arm.tau_max[j]})"
-                return (f"joint {j + 1} needs {tau[k, j]:+.2f} N m at {at:.3f} s (segment {i}), beyond its torque "
-                        f"limit {self.tau_limit[j]:.2f} N m{share}")
+    def bounds(self, traj: JointTrajectory) -> str | None:
+        """Why a well-formed trajectory is too long or has too many segments to take, or None."""
+        t0_ns, end_ns = traj.segments[0].t0_ns, traj.segments[-1].end_ns
+        if len(traj.segments) > self.max_segments:
+            return f"{len(traj.segments)} segments, more than max_trajectory_segments = {self.max_segments}"
+        if end_ns - t0_ns > self.max_duration_ns:
+            return (f"lasts {(end_ns - t0_ns) / 1e9:.3f} s, more than max_trajectory_s = "
+                    f"{self.max_duration_ns / 1e9:g} s (the driver holds by itself after a trajectory ends)")
         return None
+
+    def torque_work(self, traj: JointTrajectory, from_ns: int, tick_ns: int) -> TorqueWork:
+        """The feed-forward torque check of `traj` at every control tick from from_ns on, ticks on the grid of
+        tick_ns (a tick at or before from_ns), to run in pieces (`TorqueWork.run`)."""
+        return TorqueWork(self, traj, from_ns, tick_ns)
+
+
+class TorqueWork:
+    """The exact torque check of one trajectory: RNEA + damping at every control tick it would run at.
+
+    The driver commands only at ticks, so the ticks are what must stay within tau_limit: one row per tick
+    from the first tick at or after from_ns to the trajectory's end, except that a segment that does not move
+    (coefficients of t^1..t^5 all zero: q constant, qd = qdd = 0) is checked at its first tick only. Rows are
+    evaluated in batches (`feedforward_torque`, rneaInParallel) of at most `budget` per `run`, so a long
+    check can be spread over ticks.
+    """
+
+    def __init__(self, checker: TrajectoryChecker, traj: JointTrajectory, from_ns: int, tick_ns: int) -> None:
+        from_ns, tick_ns = operator.index(from_ns), operator.index(tick_ns)
+        self._checker = checker
+        segs = traj.segments
+        self._t_start = segs[0].t0_ns
+        self._t0s = [seg.t0_ns for seg in segs]
+        self._coeffs = np.stack([seg.coeffs for seg in segs])  # (S, 6, 7)
+        period = checker.period_ns
+        first = tick_ns + -(-(from_ns - tick_ns) // period) * period  # first tick at or after from_ns
+        end = segs[-1].end_ns
+        n = (end - first) // period + 1 if end >= first else 0
+        rel = np.arange(n, dtype=np.int64) * period  # tick times after `first` [ns]
+        t0_rel = np.array([seg.t0_ns - first for seg in segs], dtype=np.int64)
+        idx = np.searchsorted(t0_rel, rel, side="right") - 1  # the later segment wins at a boundary (evaluate)
+        keep = idx >= 0
+        still = ~np.any(self._coeffs[:, 1:, :] != 0.0, axis=(1, 2))  # segments that do not move
+        if still.any():
+            first_of_segment = np.ones(n, dtype=bool)
+            first_of_segment[1:] = idx[1:] != idx[:-1]
+            keep &= ~still[np.maximum(idx, 0)] | first_of_segment
+        self._idx = idx[keep]
+        self._t = (rel[keep] - t0_rel[self._idx]) / 1e9  # local time in the segment [s]
+        self._first = first
+        self.cursor = 0
+        self.ticks = n  #: control ticks the trajectory covers from from_ns on
+
+    @property
+    def rows(self) -> int:
+        """Inverse dynamics evaluations the whole check takes."""
+        return len(self._idx)
+
+    @property
+    def done(self) -> bool:
+        return self.cursor >= len(self._idx)
+
+    def run(self, budget: int | None) -> str | None:
+        """Check up to `budget` more rows (all with None); the reason of the first tick beyond the limit, else None."""
+        c = self._checker
+        stop = len(self._idx) if budget is None else min(len(self._idx), self.cursor + max(int(budget), 0))
+        if stop <= self.cursor:
+            return None
+        idx, t = self._idx[self.cursor:stop], self._t[self.cursor:stop, None]
+        self.cursor = stop
+        a = self._coeffs[idx]  # (m, 6, 7)
+        q = ((((a[:, 5] * t + a[:, 4]) * t + a[:, 3]) * t + a[:, 2]) * t + a[:, 1]) * t + a[:, 0]
+        qd = (((5 * a[:, 5] * t + 4 * a[:, 4]) * t + 3 * a[:, 3]) * t + 2 * a[:, 2]) * t + a[:, 1]
+        qdd = ((20 * a[:, 5] * t + 12 * a[:, 4]) * t + 6 * a[:, 3]) * t + 2 * a[:, 2]
+        tau = feedforward_torque(c.arm, q, qd, qdd, c._pool)
+        over = np.abs(tau) > c.tau_limit
+        if not over.any():
+            return None
+        k = int(np.argmax(over.any(axis=1)))
+        j = int(np.argmax(np.abs(tau[k]) / c.tau_limit))
+        i = int(idx[k])
+        at = (self._t0s[i] - self._t_start) / 1e9 + float(t[k, 0])  # after the trajectory's start [s]
+        share = "" if c.tau_fraction == 1.0 else f" ({c.tau_fraction:g} of {c.arm.tau_max[j]})"
+        return (f"joint {j + 1} needs {tau[k, j]:+.2f} N m at {at:.3f} s (segment {i}, a control tick), beyond its "
+                f"torque limit {c.tau_limit[j]:.2f} N m{share}")
 
 
 def clamp_torque(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

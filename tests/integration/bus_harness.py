@@ -14,7 +14,8 @@ from pathlib import Path
 import zenoh
 
 from runtime.bus import open_session
-from runtime.bus_config import BusConfig
+from runtime.bus_config import IDENTITIES, BusConfig
+from tt.credentials import write_credentials
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -25,11 +26,42 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def write_config(tmp_path: Path, port: int, extra: str = "") -> Path:
+#: The credentials of the deployment written for each port (write_config), for the tests' own sessions.
+_CREDENTIALS: dict[int, Path] = {}
+
+
+def credentials_for(tmp_path: Path) -> Path:
+    """This test's credentials (one CA, every identity), made once per tmp_path, as a user's `tt credentials`."""
+    directory = tmp_path / "credentials"
+    if not (directory / "ca.pem").exists():
+        write_credentials(directory, IDENTITIES)
+    return directory
+
+
+def write_config(tmp_path: Path, port: int, extra: str = "", auth: str = "tls") -> Path:
+    """A deployment on a private loopback port, secured as the shipped ones are (`auth = "none"`: open)."""
     path = tmp_path / "deployment.toml"
-    path.write_text(f'[bus]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{port}"]\n\n'
-                    f'[router]\nlisten = ["tcp/127.0.0.1:{port}"]\n\n' + extra)
+    scheme = "tls" if auth == "tls" else "tcp"
+    bus = f'[bus]\nmode = "client"\nconnect = ["{scheme}/127.0.0.1:{port}"]\nauth = "{auth}"\n'
+    if auth == "tls":
+        _CREDENTIALS[port] = credentials_for(tmp_path)
+        bus += f'credentials = "{_CREDENTIALS[port]}"\n'
+    path.write_text(bus + f'\n[router]\nlisten = ["{scheme}/127.0.0.1:{port}"]\n\n' + extra)
     return path
+
+
+def use_credentials(port: int, directory: Path) -> None:
+    """The tests' sessions on `port` join with these credentials (a deployment not written by write_config)."""
+    _CREDENTIALS[port] = directory
+
+
+def bus_for(port: int, mode: str = "client") -> BusConfig:
+    """The bus of the deployment that write_config wrote for `port` (open if it wrote none)."""
+    credentials = _CREDENTIALS.get(port)
+    scheme = "tcp" if credentials is None else "tls"
+    return BusConfig(mode=mode, connect=(f"{scheme}/127.0.0.1:{port}",),
+                     listen=(f"{scheme}/127.0.0.1:0",) if mode == "peer" else (),
+                     auth="none" if credentials is None else "tls", credentials=str(credentials or ""))
 
 
 class Processes:
@@ -66,16 +98,17 @@ class Processes:
             self.stop(name)
 
 
-def session(port: int) -> zenoh.Session:
-    return open_session(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
+def session(port: int, identity: str = "tt") -> zenoh.Session:
+    """A session on the bus of `port` as `identity` (the operator's tools by default)."""
+    return open_session(bus_for(port), identity)
 
 
-def session_when_up(port: int, timeout: float = 20.0) -> zenoh.Session:
+def session_when_up(port: int, timeout: float = 20.0, identity: str = "tt") -> zenoh.Session:
     """A session, retried while the router process is still starting."""
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return session(port)
+            return session(port, identity)
         except ConnectionError:
             if time.monotonic() > deadline:
                 raise

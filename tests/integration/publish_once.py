@@ -28,7 +28,9 @@ def stroke(t0_ns: int, seq: int, q0: np.ndarray) -> JointTrajectory:
 
 
 def main() -> None:
-    s = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{sys.argv[1]}",)))
+    credentials = sys.argv[2] if len(sys.argv) > 2 else ""  # the deployment's, or an open bus
+    s = open_session(BusConfig(connect=(f"{'tls' if credentials else 'tcp'}/127.0.0.1:{sys.argv[1]}",),
+                               auth="tls" if credentials else "none", credentials=credentials), "planner")
     latest = []
     got = threading.Event()
 

@@ -11,10 +11,9 @@ import pytest
 
 from interfaces import keys
 from runtime.bus import open_session
-from runtime.bus_config import BusConfig
 from tt.recording import Recorder, check_lines, iter_recording, select_keys
 
-from .bus_harness import Processes, free_port, session_when_up, wait_alive, write_config
+from .bus_harness import Processes, bus_for, free_port, session_when_up, wait_alive, write_config
 
 SIM_BRIDGE_ALONE = """
 [sim_bridge]
@@ -30,16 +29,14 @@ def test_a_recording_started_and_ended_mid_stream_has_exactly_what_was_published
     port = free_port()
     cfg = write_config(tmp_path, port, SIM_BRIDGE_ALONE)
     if mode == "peer":
-        cfg.write_text(cfg.read_text().replace('mode = "client"', 'mode = "peer"\nlisten = ["tcp/127.0.0.1:0"]', 1))
+        cfg.write_text(cfg.read_text().replace('mode = "client"', 'mode = "peer"\nlisten = ["tls/127.0.0.1:0"]', 1))
     procs = Processes(tmp_path)
     try:
         procs.start("router", "tt.router", "--config", str(cfg))
         admin = session_when_up(port)
         procs.start("sim_bridge", "sim_bridge", "--config", str(cfg))
         wait_alive(admin, "sim_bridge")
-        bus = BusConfig(mode=mode, connect=(f"tcp/127.0.0.1:{port}",),
-                        listen=("tcp/127.0.0.1:0",) if mode == "peer" else ())
-        s = open_session(bus)
+        s = open_session(bus_for(port, mode), "tt")
         rec = Recorder(tmp_path / "r.mcap")
         key_exprs = select_keys([keys.CLOCK, keys.SIM_WAM_STATE, keys.SIM_BALL_TRUTH])
         rec.attach(s, key_exprs)

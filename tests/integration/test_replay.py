@@ -15,7 +15,7 @@ from interfaces import keys
 from runtime.service import query_counters
 from tt.recording import Recorder, check_lines, iter_recording, read_metadata
 
-from .bus_harness import REPO, Processes, free_port, session_when_up, wait_alive
+from .bus_harness import REPO, Processes, credentials_for, free_port, session_when_up, use_credentials, wait_alive
 
 #: The planner's inputs (observations, the driver's states) and its output.
 INPUTS = (keys.VISION_BALL, keys.WAM_STATE)
@@ -28,7 +28,9 @@ DURATION_S = 4.01
 def deployment(tmp_path, port: int):
     """configs/sim.toml on a private port."""
     path = tmp_path / "deployment.toml"
-    path.write_text((REPO / "configs" / "sim.toml").read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}"))
+    use_credentials(port, credentials_for(tmp_path))
+    text = (REPO / "configs" / "sim.toml").read_text().replace("tls/127.0.0.1:7447", f"tls/127.0.0.1:{port}")
+    path.write_text(text.replace('auth = "tls"', f'auth = "tls"\ncredentials = "{credentials_for(tmp_path)}"', 1))
     return path
 
 
@@ -46,7 +48,8 @@ def wait_until_quiet(session, services: tuple[str, ...], timeout: float = 60.0) 
     deadline, last, same_since = time.monotonic() + timeout, None, time.monotonic()
     while time.monotonic() < deadline:
         now = {s: query_counters(session, s) for s in services}
-        now = {s: {k: v for k, v in c.items() if k.endswith("_out")} for s, c in now.items()}
+        # what they answer frame sets with (an idle planner also says so in a status twice a second)
+        now = {s: {k: v for k, v in c.items() if k.endswith("_out") and "status" not in k} for s, c in now.items()}
         if now != last:
             last, same_since = now, time.monotonic()
         elif time.monotonic() - same_since > 1.0:
@@ -98,7 +101,8 @@ def test_a_planner_fed_the_recorded_inputs_sends_the_recorded_trajectories_bit_f
 
         # ---- the replay: a fresh planner alone on its own bus ---------------------------------------------
         port2 = free_port()
-        endpoint = f"tcp/127.0.0.1:{port2}"
+        endpoint = f"tls/127.0.0.1:{port2}"
+        use_credentials(port2, credentials_for(tmp_path))
         procs.start("router2", "tt.router", "--config", str(cfg), "-l", endpoint)
         s2 = session_when_up(port2)
         procs.start("planner2", "services.planner", "--config", str(cfg), "--run-mode", "lockstep", "-e", endpoint)
@@ -107,7 +111,7 @@ def test_a_planner_fed_the_recorded_inputs_sends_the_recorded_trajectories_bit_f
         replayed.attach(s2, [keys.PLANNER_TRAJECTORY])
         replayed.mark_start(s2, ["planner"])
         run = subprocess.run([sys.executable, "-m", "tt.cli", "replay", str(original), "--keys", *INPUTS,
-                              "--speed", "lockstep", "--config", str(cfg), "-e", endpoint],
+                              "--speed", "lockstep", "--wait-s", "30", "--config", str(cfg), "-e", endpoint],
                              cwd=REPO, capture_output=True, text=True, timeout=180)
         assert run.returncode == 0, run.stdout + run.stderr + procs.log("planner2")
         assert "paced by tt/planner/status (planner) for tt/vision/ball" in run.stdout, run.stdout

@@ -49,7 +49,7 @@ def test_ten_thousand_malformed_payloads_per_key(tmp_path):
 mode = "realtime"
 render = false
 seed = 3
-""")
+""", auth="none")  # an open bus: this test sends on sim_bridge's keys as nobody may on the secured one
     procs = Processes(tmp_path)
     procs.start("router", "tt.router", "--config", str(cfg))
     s = session(port)
@@ -80,6 +80,10 @@ seed = 3
         sender.start()
         pubs[keys.SIM_SERVE].put(encode(ServeCommand(stamp_ns=0, ball_id=77, mode="launcher", seed=None,
                                                      p0_WB=None, v0_WB=None, w0_WB=None)))
+        # a valid message but an absurd serve: 1e6 m/s is refused and counted, nothing is played
+        pubs[keys.SIM_SERVE].put(encode(ServeCommand(stamp_ns=0, ball_id=78, mode="state", seed=None,
+                                                     p0_WB=[0.0, 1.8, 0.9], v0_WB=[0.0, -1e6, 0.0],
+                                                     w0_WB=[0.0, 0.0, 0.0])))
         for key in SUBSCRIBED:
             for payload in bad:
                 pubs[key].put(payload)
@@ -91,13 +95,16 @@ seed = 3
         for key in SUBSCRIBED:
             assert counters[counter_name(key, "decode_errors")] == N_BAD, key
         assert counters[counter_name(keys.SIM_WAM_TORQUE, "in")] == n_valid
-        assert counters[counter_name(keys.SIM_SERVE, "in")] == 1
+        assert counters[counter_name(keys.SIM_SERVE, "in")] == 2
+        assert counters["serves_refused"] == 1
         assert counters.get("handler_errors", 0) == 0
         # the valid serve was played and judged while the flood went on
         deadline = time.monotonic() + 10
         while not outcomes and time.monotonic() < deadline:
             time.sleep(0.1)
+        time.sleep(1.0)
         assert [o.ball_id for o in outcomes] == [77]
+        assert "serve refused" in procs.log("sim_bridge") and "1e+06" in procs.log("sim_bridge")
         n_states = len(states)
         time.sleep(0.3)
         assert len(states) > n_states  # still ticking

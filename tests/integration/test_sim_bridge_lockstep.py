@@ -32,7 +32,8 @@ wait_for = ["wam_driver"]
 """)
     procs = Processes(tmp_path)
     procs.start("router", "tt.router", "--config", str(cfg))
-    s = session(port)
+    s = session(port, "wam_driver")  # this test plays the driver: its identity on a secured bus
+    watcher = session(port)  # and watches the rest as the operator's tools do
     got = {"states": [], "frames": [], "truth": []}
     lock = threading.Lock()
     pub = s.declare_publisher(keys.SIM_WAM_TORQUE)
@@ -58,8 +59,8 @@ wait_for = ["wam_driver"]
     token = s.liveliness().declare_token("tt/alive/wam_driver")  # this test plays the driver
     subs = [s.declare_subscriber(keys.SIM_LOCKSTEP_TICK, lambda _sample: None),  # a lockstep driver listens to it
             s.declare_subscriber(keys.SIM_WAM_STATE, on_state),
-            s.declare_subscriber(keys.SIM_CAMERA_FRAME, on_frame),
-            s.declare_subscriber(keys.SIM_BALL_TRUTH, on_truth)]
+            watcher.declare_subscriber(keys.SIM_CAMERA_FRAME, on_frame),
+            watcher.declare_subscriber(keys.SIM_BALL_TRUTH, on_truth)]
     try:
         wait_alive(s, "router")
         time.sleep(0.3)
@@ -72,6 +73,7 @@ wait_for = ["wam_driver"]
             sub.undeclare()
         token.undeclare()
         s.close()
+        watcher.close()
         procs.stop_all()
     return got
 
@@ -102,3 +104,60 @@ def test_two_lockstep_runs_with_the_same_seed_give_identical_ball_truth(runs):
     assert len(a) == int(SIM_SECONDS / 0.002)
     assert np.ptp(a[:, 2]) > 1.0  # a ball really flew
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_silent_driver_is_named_braked_for_and_waited_for_again_once_it_answers(tmp_path):
+    """The driver (this test) answers ticks 0-99, is silent for ticks 100-299 while holding its token, then
+    answers again: sim_bridge names it after answer_timeout_s, steps on with the arm on its brakes, reports it
+    on tt/sim/status, and waits for it again from its first answer on."""
+    port = free_port()
+    cfg = write_config(tmp_path, port, """
+[sim_bridge]
+mode = "lockstep"
+render = false
+duration_s = 1.0
+wait_for = ["wam_driver"]
+answer_timeout_s = 1.0
+""")
+    procs = Processes(tmp_path)
+    procs.start("router", "tt.router", "--config", str(cfg))
+    s = session(port, "wam_driver")  # this test plays the driver: its identity on a secured bus
+    watcher = session(port)
+    states, statuses = [], []
+    pub = s.declare_publisher(keys.SIM_WAM_TORQUE)
+
+    def on_state(sample):
+        msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+        states.append((msg.seq, float(np.max(np.abs(msg.qd)))))
+        if not 100 <= msg.seq < 300:
+            pub.put(encode(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=np.full(7, 0.5), brake=False)))
+
+    token = s.liveliness().declare_token("tt/alive/wam_driver")
+    subs = [s.declare_subscriber(keys.SIM_LOCKSTEP_TICK, lambda _sample: None),
+            s.declare_subscriber(keys.SIM_WAM_STATE, on_state),
+            watcher.declare_subscriber(keys.SIM_STATUS, lambda sample: statuses.append(
+                keys.decode(str(sample.key_expr), sample.payload.to_bytes())))]
+    try:
+        wait_alive(s, "router")
+        time.sleep(0.3)
+        proc = procs.start("sim_bridge", "sim_bridge", "--config", str(cfg))
+        rc = proc.wait(120)
+        log = procs.log("sim_bridge")
+        assert rc == 0, log  # it carried on to the end of its run instead of exiting
+        time.sleep(0.3)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        token.undeclare()
+        s.close()
+        watcher.close()
+        procs.stop_all()
+    assert [seq for seq, _ in states] == list(range(500))  # every tick went out
+    assert "wam_driver did not answer tick 100 within 1 s (alive)" in log
+    assert "wam_driver answers again" in log
+    named = [m for m in statuses if "wam_driver" in m.missing]
+    assert named and "did not answer tick 100" in named[0].reason and named[0].counters["answer_timeouts"] == 1
+    braked = [qd for seq, qd in states if 110 <= seq <= 300]
+    assert max(braked) == 0.0  # on the brakes while nobody answered: no joint moves
+    assert max(qd for seq, qd in states if seq > 320) > 0.05  # the driver's torques act again
+    assert "wam_driver" not in statuses[-1].missing  # counted again at the end (vision, planner never came)

@@ -1,5 +1,6 @@
 """Driver safety properties: torques within limits whatever happens, trajectories leaving the joint
-limits refused, accepted trajectories within limits everywhere, the hold within one period of the end."""
+limits refused, accepted trajectories within limits everywhere, the hold within one period of the end, and
+a check spread over ticks by the budget giving the verdict of a check in one go."""
 
 from __future__ import annotations
 
@@ -162,3 +163,48 @@ def test_splice_is_accepted_exactly_within_the_tolerance(u_hold, joint, ratio, v
     verdict = core.on_trajectory(traj, PERIOD)
     if abs(ratio - 1.0) > 1e-6:  # away from the boundary, where rounding decides
         assert verdict.accepted is (ratio < 1.0), verdict.reason
+
+
+@st.composite
+def gentle_trajectories(draw, t0_ns: int) -> JointTrajectory:
+    """From the hold at Q_mid, 1-3 segments that are mostly within the limits, some just beyond the torque
+    limit: the cases where a spread check must give the same answer as a whole one."""
+    q_mid = 0.5 * (Q_LO + Q_HI)
+    n = draw(st.integers(1, 3))
+    states = [(q_mid, ZERO, ZERO)]
+    for _ in range(n):
+        dq = draw(hnp.arrays(np.float64, (7,), elements=st.floats(-0.4, 0.4)))
+        states.append((q_mid + dq, ZERO, ZERO))
+    segs, t = [], t0_ns
+    for i in range(n):
+        seg = quintic_segment(t, draw(st.floats(0.1, 1.5)), *states[i], *states[i + 1])
+        segs.append(seg)
+        t = seg.end_ns
+    return JointTrajectory(stamp_ns=0, seq=1, segments=tuple(segs))
+
+
+@FAST
+@given(data=st.data(), budget=st.integers(10, 3000), base=st.integers(0, 500), phase_ns=st.integers(0, PERIOD - 1))
+def test_a_check_spread_over_ticks_gives_the_verdict_of_a_check_in_one_go(data, budget, base, phase_ns):
+    """Queued and checked within a budget, a trajectory that starts in the future gets the verdict it gets
+    when checked at once (and, refused, for the same first tick beyond the limit)."""
+    import dataclasses
+
+    q_mid = 0.5 * (Q_LO + Q_HI)
+    t_start = 2 * PERIOD + phase_ns
+    traj = data.draw(gentle_trajectories(t_start + 400_000_000))
+    whole = holding_core(q_mid, t_ns=t_start).on_trajectory(traj, t_start)
+    cfg = dataclasses.replace(CONFIG, check_budget_per_tick=budget, check_base_cost=base)
+    core = DriverCore(cfg, ARM)
+    core.on_state(t_start, q_mid, ZERO)
+    core.tick(t_start)
+    core.submit(traj)
+    verdicts, t = [], t_start
+    while not verdicts:
+        verdicts = core.take_in(t)
+        t += PERIOD
+        core.on_state(t, q_mid, ZERO)
+        core.tick(t)
+    assert verdicts[0].accepted == whole.accepted, (verdicts[0].reason, whole.reason)
+    if not whole.accepted:
+        assert verdicts[0].reason.split(" at ")[0] == whole.reason.split(" at ")[0]

@@ -2,7 +2,9 @@
 
 A Harness says how to build a backend and how to let one control period pass: for `fake` the test
 advances time itself; for `sim` it waits for the next tick of a real sim_bridge process (realtime, no
-rendering) on a private loopback port. Each test runs against every harness unchanged.
+rendering) on a private loopback port; for `barrett` the simulated pucks of sim_bridge/pucks.py over an ideal
+arm answer on python-can's virtual bus, and a period passes when the arm has stepped and the backend has read
+the new positions. Each test runs against every harness unchanged.
 """
 
 from __future__ import annotations
@@ -14,13 +16,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from runtime.bus_config import BusConfig
 from runtime.service import Service
 from services.arm_model import load_arm_model
 from services.wam_driver.backends import Backend, JointReading, LifecycleError, create_backend
 from services.wam_driver.backends.fake import FakeBackend
 from services.wam_driver.config import DriverConfig
-from tests.integration.bus_harness import Processes, free_port, session_when_up, wait_alive, write_config
+from tests.integration.bus_harness import Processes, bus_for, free_port, session_when_up, wait_alive, write_config
 
 ARM = load_arm_model()
 
@@ -29,6 +30,7 @@ ARM = load_arm_model()
 class Harness:
     make: Callable[[], Backend]  #: a new backend, closed
     advance: Callable[[Backend], None]  #: let one control period pass
+    tau_resolution: float = 1e-12  #: how exactly write() sends a torque [N m] (barrett: one puck current unit)
 
 
 def _fake_advance(backend: Backend) -> None:
@@ -53,7 +55,7 @@ def sim_service(tmp_path_factory):
         probe = session_when_up(port)
         wait_alive(probe, "router")
         probe.close()
-        service = Service("conformance", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        service = Service("wam_driver", bus_for(port))  # the backend runs as the driver's identity
         procs.start("sim_bridge", "sim_bridge", "--config", str(cfg))
         wait_alive(service.session, "sim_bridge")
         yield service
@@ -63,13 +65,28 @@ def sim_service(tmp_path_factory):
         procs.stop_all()
 
 
-HARNESSES = ("fake", "sim")
+HARNESSES = ("fake", "sim", "barrett")
+
+
+@pytest.fixture(scope="module")
+def puck_rig():
+    """barrett: simulated pucks over an ideal arm on python-can's virtual bus (tests/unit/barrett_rig.py)."""
+    from tests.unit.barrett_rig import PuckRig
+
+    rig = PuckRig()
+    yield rig
+    rig.close()
 
 
 @pytest.fixture(params=HARNESSES)
 def harness(request) -> Harness:
     if request.param == "fake":
         return Harness(make=lambda: FakeBackend(DriverConfig(), arm=ARM), advance=_fake_advance)
+    if request.param == "barrett":
+        from tests.unit.barrett_rig import advance
+
+        rig = request.getfixturevalue("puck_rig")
+        return Harness(make=rig.backend, advance=lambda b: advance(rig, b), tau_resolution=0.02)
     service = request.getfixturevalue("sim_service")
     return Harness(make=lambda: create_backend(DriverConfig(backend="sim"), service=service), advance=_sim_advance)
 
@@ -133,7 +150,7 @@ def test_read_shapes_and_stamps(backend, harness):
     assert stamps == sorted(stamps) and stamps[-1] > stamps[0]
 
 
-def test_write_returns_what_was_sent(backend):
+def test_write_returns_what_was_sent(backend, harness):
     backend.open()
     backend.activate()
     q = backend.read().q
@@ -142,7 +159,7 @@ def test_write_returns_what_was_sent(backend):
         tau = gravity(q) + rng.uniform(-0.5, 0.5, 7) * ARM.tau_max * 0.1
         sent = backend.write(tau)
         assert sent.shape == (7,) and sent.dtype == np.float64
-        np.testing.assert_allclose(sent, tau, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sent, tau, rtol=0, atol=harness.tau_resolution)
         assert sent is not tau
 
 
@@ -170,6 +187,9 @@ def test_context_manager(harness):
 
 def test_create_backend_by_name(harness, request):
     name = harness.make().name
-    options = {"arm": ARM} if name == "fake" else {"service": request.getfixturevalue("sim_service")}
+    if name == "barrett":
+        options = {"bus": request.getfixturevalue("puck_rig").host_bus}
+    else:
+        options = {"arm": ARM} if name == "fake" else {"service": request.getfixturevalue("sim_service")}
     backend = create_backend(DriverConfig(backend=name), **options)
     assert backend.name == name and backend.state == "closed"

@@ -94,17 +94,6 @@ def test_barrett_fails_at_open_naming_what_is_missing(monkeypatch):
     assert backend.state == "closed"
 
 
-def test_barrett_with_everything_present_still_does_not_pretend(monkeypatch, tmp_path):
-    conf = tmp_path / "default.conf"
-    conf.write_text("")
-    backend = BarrettBackend(DriverConfig(), libbarrett_config=str(conf))
-    monkeypatch.setattr(barrett_module.ctypes.util, "find_library", lambda name: "libbarrett.so")
-    monkeypatch.setattr(BarrettBackend, "missing", lambda self: [])
-    with pytest.raises(BackendUnavailableError, match="not written yet"):
-        backend.open()
-    assert backend.state == "closed"
-
-
 def test_barrett_needs_500_hz():
     with pytest.raises(ValueError, match="500 Hz"):
         BarrettBackend(DriverConfig(control_period_ns=1_000_000))

@@ -23,10 +23,10 @@ def test_defaults_are_the_reference_values():
 
 
 def test_from_toml_reads_a_deployment_table():
-    text = """
+    text = f"""
     [wam_driver]
     backend = "barrett"
-    model_path = "/opt/wam/wam7.xml"
+    model_path = "{DEFAULT_WAM_MJCF}"
     kp = [100, 150, 50, 25, 5, 5, 1.25]
     state_timeout_ns = 6_000_000
     splice_q_tol_rad = 2e-3
@@ -36,7 +36,7 @@ def test_from_toml_reads_a_deployment_table():
     """
     cfg = DriverConfig.from_toml(tomllib.loads(text)["wam_driver"])
     assert cfg.backend == "barrett"
-    assert cfg.model_path == Path("/opt/wam/wam7.xml")
+    assert cfg.model_path == Path(DEFAULT_WAM_MJCF)  # it must exist: the config checks the file
     assert cfg.kp == (100.0, 150.0, 50.0, 25.0, 5.0, 5.0, 1.25)
     assert all(isinstance(k, float) for k in cfg.kp)
     assert cfg.state_timeout_ns == 6_000_000
@@ -62,11 +62,29 @@ def test_from_toml_reads_a_deployment_table():
     ({"backend": "sym"}, "backend", "is not a backend"),
     ({"backend_options": [1, 2]}, "backend_options", "table"),
     ({"model_path": 3}, "model_path", "expected a path"),
+    ({"max_trajectory_s": float("nan")}, "max_trajectory_s", "finite"),
+    ({"max_trajectory_s": 0.0}, "max_trajectory_s", "outside"),
+    ({"max_trajectory_segments": 17}, "max_trajectory_segments", "outside"),
+    ({"queue_length": 0}, "queue_length", "outside"),
+    ({"check_budget_per_tick": 1.5}, "check_budget_per_tick", "expected an integer"),
+    ({"backwards_states_fault": 0}, "backwards_states_fault", "outside"),
+    ({"epoch_brake_ns": -1}, "epoch_brake_ns", "outside"),
+    ({"required_peers": ["planer"]}, "required_peers", "is not a service"),
+    ({"required_peers": ["wam_driver"]}, "required_peers", "is not a service"),
+    ({"required_peers": "planner"}, "required_peers", "expected a list"),
 ])
+
 def test_bad_values_name_their_key(table, key, words):
     with pytest.raises(ValueError, match=rf"\b{key}\b.*{words}") as info:
         DriverConfig.from_toml(table)
     assert key in str(info.value)
+
+
+def test_required_peers_default_to_the_other_services_of_the_profile():
+    assert DriverConfig(backend="sim").required_peers == ("sim_bridge", "vision", "planner")
+    assert DriverConfig(backend="barrett").required_peers == ("vision", "planner")
+    assert DriverConfig.from_toml({"required_peers": []}).required_peers == ()
+    assert DriverConfig.from_toml({"required_peers": ["planner", "planner"]}).required_peers == ("planner",)
 
 
 def test_direct_construction_is_validated_too():

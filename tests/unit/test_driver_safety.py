@@ -1,4 +1,5 @@
-"""Safety rules: exact joint and speed extremes, sampled feed-forward torques, the clamp, state faults."""
+"""Safety rules: exact joint and speed extremes, feed-forward torques at every tick, bounds, the clamp, state
+faults."""
 
 from __future__ import annotations
 
@@ -88,14 +89,69 @@ def test_torque_limit_by_sampled_rnea(arm):
     assert kind == "torque" and "(0.05 of" in reason
 
 
-def test_torque_samples_are_capped_but_cover_every_segment(arm):
-    checker = TrajectoryChecker(arm, DriverConfig(torque_check_dt_s=0.004, torque_check_max_samples=100))
-    segs = [quintic_segment(0, 300.0, Q0, ZERO, ZERO, Q0, ZERO, ZERO)]
-    segs.append(quintic_segment(segs[0].end_ns, 0.1, Q0, ZERO, ZERO, Q0, ZERO, ZERO))
-    samples = checker.sample_times(JointTrajectory(stamp_ns=0, seq=1, segments=tuple(segs)), 0)
-    assert sum(len(t) for _, t in samples) <= 100 + 2 * len(segs)
-    assert [i for i, _ in samples] == [0, 1]
-    assert all(t[0] == 0.0 and t[-1] == pytest.approx(s.duration_s) for (_, t), s in zip(samples, segs, strict=True))
+def _stroke_then_hold(q1: np.ndarray, hold_s: float, move_s: float = 0.1) -> JointTrajectory:
+    segs = [quintic_segment(0, move_s, Q0, ZERO, ZERO, q1, ZERO, ZERO)]
+    segs.append(quintic_segment(segs[0].end_ns, hold_s, q1, ZERO, ZERO, q1, ZERO, ZERO))
+    return JointTrajectory(stamp_ns=0, seq=1, segments=tuple(segs))
+
+
+def test_a_short_violent_move_before_a_long_hold_is_refused(arm):
+    """The issue's case: a 0.1 s move far beyond joint 2's torque limit, then 599 s of hold. A sparse sample
+    saw only the move's ends (where qdd = 0); the duration bound refuses it, and so does the check at ticks."""
+    q1 = Q0.copy()
+    q1[1] += 0.5
+    traj = _stroke_then_hold(q1, 599.0)
+    assert "lasts 599.100 s, more than max_trajectory_s = 30 s" in TrajectoryChecker(arm, DriverConfig()).bounds(traj)
+    unbounded = TrajectoryChecker(arm, DriverConfig(max_trajectory_s=600.0))
+    assert unbounded.bounds(traj) is None
+    kind, reason = unbounded.check(traj, 0)
+    assert kind == "torque" and "joint 2 needs" in reason and "a control tick" in reason
+    # The hold is checked once: the whole check costs one row per tick of the move and one for the hold.
+    work = unbounded.torque_work(traj, 0, 0)
+    assert work.ticks == 599_100_000_000 // 2_000_000 + 1
+    assert work.rows == 0.1 / 0.002 + 1
+
+
+def test_torques_are_checked_at_every_tick_and_only_there(arm):
+    """A peak between ticks is never commanded; a peak at a tick is found whatever the tick phase."""
+    checker = TrajectoryChecker(arm, DriverConfig())
+    q1 = Q0.copy()
+    q1[1] += 0.5
+    traj = JointTrajectory(stamp_ns=0, seq=1, segments=(quintic_segment(0, 0.15, Q0, ZERO, ZERO, q1, ZERO, ZERO),))
+    for phase in range(0, 2_000_000, 250_000):
+        work = checker.torque_work(traj, 0, phase)
+        assert work.ticks == len(range(phase, 150_000_001, 2_000_000))
+        assert work.run(None) is not None
+
+
+def test_a_torque_check_can_be_spread_over_ticks_with_the_same_answer(arm):
+    checker = TrajectoryChecker(arm, DriverConfig())
+    q1 = Q0.copy()
+    q1[1] += 0.5
+    fast = JointTrajectory(stamp_ns=0, seq=1, segments=(quintic_segment(0, 0.15, Q0, ZERO, ZERO, q1, ZERO, ZERO),))
+    slow = JointTrajectory(stamp_ns=0, seq=1, segments=(quintic_segment(0, 1.0, Q0, ZERO, ZERO, q1, ZERO, ZERO),))
+    for traj in (fast, slow):
+        whole = checker.torque_work(traj, 0, 0).run(None)
+        work = checker.torque_work(traj, 0, 0)
+        pieces = []
+        while not work.done and not pieces:
+            reason = work.run(7)
+            if reason is not None:
+                pieces.append(reason)
+        assert (pieces[0] if pieces else None) == whole
+    assert checker.torque_work(slow, 0, 0).run(None) is None
+
+
+def test_segment_and_duration_bounds(arm):
+    checker = TrajectoryChecker(arm, DriverConfig(max_trajectory_segments=2, max_trajectory_s=1.0))
+    segs = [quintic_segment(0, 0.3, Q0, ZERO, ZERO, Q0, ZERO, ZERO)]
+    for _ in range(2):
+        segs.append(quintic_segment(segs[-1].end_ns, 0.3, Q0, ZERO, ZERO, Q0, ZERO, ZERO))
+    assert "3 segments, more than max_trajectory_segments = 2" in checker.bounds(
+        JointTrajectory(stamp_ns=0, seq=1, segments=tuple(segs)))
+    assert checker.bounds(JointTrajectory(stamp_ns=0, seq=1, segments=tuple(segs[:2]))) is None
+    long = (quintic_segment(0, 1.001, Q0, ZERO, ZERO, Q0, ZERO, ZERO),)
+    assert "lasts 1.001 s" in checker.bounds(JointTrajectory(stamp_ns=0, seq=1, segments=long))
 
 
 def test_malformed_reason_accepts_good_trajectories():

@@ -25,7 +25,7 @@ from tt.up import UpConfig
 
 REPO = Path(__file__).resolve().parents[2]
 #: Every deployment file and the profile it is for.
-DEPLOYMENTS = {"configs/sim.toml": "sim", "configs/lab.toml": "lab",
+DEPLOYMENTS = {"configs/sim.toml": "sim", "configs/lab.toml": "lab", "configs/hil.toml": "sim",
                "configs/compose/sim.toml": "sim", "configs/compose/lab.toml": "lab"}
 
 
@@ -113,18 +113,15 @@ def test_sim_bridge_waits_only_for_lockstep_participants(path, monkeypatch):
 def test_deployment_configures_the_links_of_its_profile(path, profile, monkeypatch):
     """In sim the driver talks to the simulated arm over the bus and vision reads sim_bridge's frames (the
     graph's sim-only links); in the lab neither: the driver commands a real arm, vision real cameras."""
-    import importlib
-
     monkeypatch.chdir(REPO)
     doc = load_deployment(REPO / path)
     driver = build(doc, "wam_driver", DriverConfig.from_toml)
-    module, cls = BACKENDS[driver.backend].split(":")
-    needs_bus = getattr(importlib.import_module(module), cls).needs_bus
-    driver_links = {link.key for link in (*graph.WAM_DRIVER.publishes, *graph.WAM_DRIVER.subscribes)
-                    if link.profiles == ("sim",)}
-    assert needs_bus == (profile == "sim"), (
-        f"{path} ({profile}): wam_driver backend {driver.backend!r} "
-        + ("does not talk to the simulated arm: it would not declare " + ", ".join(sorted(driver_links))
-           if profile == "sim" else "talks over the bus to a simulated arm that the lab does not run"))
+    assert driver.backend in BACKENDS
+    pucks = doc.get("sim_bridge", {}).get("pucks_dir")
+    if profile == "lab":
+        assert driver.backend != "sim", f"{path} (lab): the driver talks to a simulated arm the lab does not run"
+    else:  # the simulated arm: over the bus, or over CAN through sim_bridge's simulated pucks
+        assert driver.backend == "sim" or (driver.backend == "barrett" and pucks), (
+            f"{path} (sim): wam_driver backend {driver.backend!r} has no simulated arm to talk to")
     source = doc.get("vision", {}).get("source", VisionNodeConfig.source)
     assert (source == "sim") == (profile == "sim"), f"{path} ({profile}): vision source {source!r}"

@@ -84,6 +84,10 @@ class _Liveliness:
     def declare_token(self, key: str, **options: Any) -> Declaration:
         return self._session._declare("token", key, options=options)
 
+    def declare_subscriber(self, key: str, handler: Callable[[Any], None], **options: Any) -> Declaration:
+        """Watching liveliness (the driver's peers, sim_bridge's participants): not a key of the graph."""
+        return self._session._declare("liveliness_subscriber", key, handler, options)
+
     def get(self, _key: str, **_options: Any) -> list[Any]:
         return []  # nobody else is on this bus: no service is alive
 

@@ -12,6 +12,7 @@ CONTRACT_KEYS = {  # docs/interfaces.md: the streams, the calibrations, the lock
     "tt/clock", "tt/sim/camera/*/frame", "tt/sim/camera/*/calibration", "tt/sim/ball/truth", "tt/sim/outcome",
     "tt/sim/serve", "tt/sim/wam/state", "tt/sim/lockstep/tick", "tt/sim/wam/torque", "tt/vision/ball",
     "tt/planner/status", "tt/planner/trajectory", "tt/wam/state", "tt/wam/status", "tt/admin/*/counters",
+    "tt/sim/status",
 }
 
 

@@ -28,6 +28,7 @@ from interfaces.messages import (
     PlannerStatus,
     ServeCommand,
     ServiceCounters,
+    SimStatus,
     TrajectorySegment,
     WamState,
     WamStatus,
@@ -65,6 +66,8 @@ def examples() -> dict[type[Message], Message]:
         LockstepTick(stamp_ns=5, seq=3, trajectory_seq=None),
         LockstepTick(stamp_ns=5, seq=3, trajectory_seq=7),
         ServiceCounters(stamp_ns=5, service="vision", counters={"tt_sim_camera_frame_in": 12}),
+        SimStatus(stamp_ns=6, epoch=123, missing={"planner": 4}, reason="planner left the bus",
+                  counters={"participants_lost": 1}),
     ]
     return {type(m): m for m in msgs}
 
@@ -230,7 +233,7 @@ def test_example_round_trip(cls: type[Message]) -> None:
 def test_wire_format_is_a_plain_msgpack_map() -> None:
     raw = msgpack.unpackb(encode(arm))
     assert raw == {"v": 1, "type": "ArmState", "stamp_ns": 2_000_000, "seq": 1, "q": [0.0] * 7,
-                   "qd": [0.0] * 7, "tau_applied": [0.0] * 7}
+                   "qd": [0.0] * 7, "tau_applied": [0.0] * 7, "epoch": 0}
     assert msgpack.unpackb(encode(calib))["K"] == [[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]]
 
 

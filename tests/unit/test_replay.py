@@ -48,7 +48,8 @@ def recording(tmp_path, items: list[tuple[str, bytes, int]]):
 
 @pytest.fixture
 def session():
-    s = open_session(BusConfig(mode="peer", connect=(), listen=()))  # alone: puts reach its own subscribers
+    # alone: puts reach its own subscribers
+    s = open_session(BusConfig(mode="peer", connect=(), listen=(), auth="none"), "tt")
     yield s
     s.close()
 

@@ -29,3 +29,63 @@ def test_a_brake_answer_is_none():
     inbox = _Inbox(FrameBarrier(0))
     inbox.on_torque("k", torque(0, 1.0, brake=True))
     assert inbox.take_answer(0) == (0, None)
+
+
+def test_a_token_counts_at_once_and_is_gone_only_after_two_looks_without_it():
+    inbox = _Inbox(FrameBarrier(0))
+    assert inbox.alive is None  # nothing looked at yet: nobody is judged
+    assert inbox.looked({"wam_driver", "planner"})
+    assert inbox.alive == {"wam_driver", "planner"}  # the first look is taken as it is: vision is not there
+    assert not inbox.looked({"wam_driver"})  # one look without the planner: maybe a racing reply
+    assert "planner" in inbox.alive
+    assert inbox.looked({"wam_driver"})
+    assert inbox.alive == {"wam_driver"}  # two looks: gone
+    assert inbox.looked({"wam_driver", "planner", "vision"})  # back at once
+    assert inbox.alive == {"wam_driver", "planner", "vision"}
+
+
+def test_the_newest_answered_tick_and_the_planners_idle_statuses_are_kept():
+    from interfaces.messages import PlannerStatus
+
+    inbox = _Inbox(FrameBarrier(0))
+    for seq in (4, 2):
+        inbox.on_torque("k", torque(seq, 0.0))
+    assert inbox.newest_torque_seq == 4
+
+    def status(obs_seq):
+        return PlannerStatus(stamp_ns=0, obs_seq=obs_seq, stage="awaiting", track_id=None, p_WH=None, hit_time_ns=None,
+                             goal_bounce_xy_W=None, goal_net_z_W=None, trajectory_seq=None, reason="")
+
+    inbox.on_planner_status("k", status(3))
+    assert inbox.answered_obs_seq == 3 and inbox.planner_idle_s == 0.0  # an answer is not an idle status
+    inbox.on_planner_status("k", status(None))
+    assert inbox.planner_idle_s > 0.0 and inbox.answered_obs_seq == 3
+
+
+def test_a_restarted_planner_leaves_no_trajectory_required():
+    barrier = FrameBarrier(0)
+    barrier.captured(0, 0)
+    barrier.answered(0, 7)
+    assert barrier.settle(0) == 7
+    barrier.answered(1, 8)  # answered, not settled yet, when the planner died
+    barrier.forget_trajectories()
+    assert barrier.required_trajectory_seq is None
+    assert barrier.settle(1) is None  # the dead planner's answer is gone with it
+
+
+def test_a_token_subscriber_event_is_taken_at_once():
+    inbox = _Inbox(FrameBarrier(0))
+    inbox.looked({"wam_driver", "planner", "vision"})
+    inbox.on_token("planner", False)
+    assert inbox.alive == {"wam_driver", "vision"}  # a deleted token: gone at once, no second look
+    inbox.on_token("router", True)  # not a service sim_bridge watches
+    inbox.on_token("planner", True)
+    assert inbox.alive == {"wam_driver", "vision", "planner"}
+
+
+def test_a_token_that_came_back_is_not_dropped_by_an_old_look():
+    inbox = _Inbox(FrameBarrier(0))
+    inbox.looked(set())  # a look before the planner started
+    inbox.on_token("planner", True)
+    inbox.looked(set())  # one stale look: not yet two in a row since the token came
+    assert "planner" in inbox.alive

@@ -125,6 +125,11 @@ class Backend(abc.ABC):
         same run every time; a real arm never does, and this default is its answer."""
         return None
 
+    def epoch(self) -> int | None:
+        """The epoch of the world the state last read comes from (ArmState.epoch: it changes when a simulated
+        world restarts and its clock starts again at 0); None for an arm that has only one (the real WAM)."""
+        return None
+
     def write(self, tau: ArrayLike) -> np.ndarray:
         """Send joint torques tau [N m] for the next control period; returns the torques actually sent."""
         self._require("write", "active")

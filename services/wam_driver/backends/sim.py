@@ -6,6 +6,13 @@ JointTorque that answers it (tt/sim/wam/torque, same seq). The backend is clocke
 LockstepTick of the same seq (tt/sim/lockstep/tick) names the trajectory the driver must hold before it
 answers; a tick is ready only with both, and `command_barrier()` hands that seq to the driver, which knows
 nothing of the simulator (runtime/lockstep.py).
+
+Bad states. A state of the same epoch that is older in both seq and stamp than the newest is a duplicate
+and dropped; anything else goes to the driver's core, which judges stamps (a forged seq alone cannot hide
+the real stream). In lockstep, where every tick is answered in order, a state of the same epoch is queued
+only if it is the next tick (seq + 1); a new epoch (a restarted sim_bridge) starts the queue again.
+Dropped states are counted (`sim_states_dropped`). A tick whose LockstepTick is lost (a driver that joins
+a running world) is answered naming no trajectory once a later tick's is there (`sim_ticks_without_barrier`).
 """
 
 from __future__ import annotations
@@ -49,6 +56,8 @@ class SimBackend(Backend):
         self._current: ArmState | None = None
         self._barriers: dict[int, int | None] = {}  # lockstep: tick seq -> trajectory seq it needs
         self._barrier: int | None = None  # lockstep: that of the tick last read
+        self._newest_tick: int | None = None  # lockstep: seq of the newest LockstepTick
+        self._queued: ArmState | None = None  # lockstep: the newest state queued
         self._publisher: Any = None
 
     def command_barrier(self) -> int | None:
@@ -60,22 +69,51 @@ class SimBackend(Backend):
 
     def _on_tick(self, _key: str, msg: LockstepTick) -> None:
         with self._cond:
+            if self._newest_tick is not None and msg.seq < self._newest_tick:
+                # one sim_bridge numbers its ticks upwards, in order on this key: this is a new world's, and
+                # the old world's unread ticks must not stand for the new world's ticks of the same seq
+                for seq in [s for s in self._barriers if s > msg.seq]:
+                    del self._barriers[seq]
+            self._newest_tick = msg.seq
             self._barriers[msg.seq] = msg.trajectory_seq
             self._cond.notify_all()
 
     def _tick_ready(self) -> bool:
-        """(under the lock) Whether a tick newer than the last read is here; lockstep: with its LockstepTick."""
-        if self._lockstep:
-            return bool(self._queue) and self._queue[0].seq in self._barriers
-        return self._latest is not None and self._latest.seq != self._read_seq
+        """(under the lock) Whether a tick newer than the last read is here; lockstep: with its LockstepTick,
+        or with a later queued tick's (see `_lost_barrier`)."""
+        if not self._lockstep:
+            return self._latest is not None and self._latest.seq != self._read_seq
+        queue = self._queue
+        return bool(queue) and (queue[0].seq in self._barriers or self._lost_barrier())
+
+    def _lost_barrier(self) -> bool:
+        """(under the lock) Lockstep: whether the head tick's LockstepTick will never come: a later queued
+        tick of the same world has its LockstepTick, and those come in order (one publisher, one key). A
+        driver that joins a running world gets a tick's ArmState without its LockstepTick, published before
+        its subscription matched. Such a tick names no trajectory; it is answered, not skipped, since
+        sim_bridge may be waiting for exactly that answer."""
+        return any(msg.seq in self._barriers for msg in list(self._queue)[1:])
 
     def _on_state(self, _key: str, msg: ArmState) -> None:
         with self._cond:
-            if self._latest is not None and msg.seq <= self._latest.seq and msg.stamp_ns >= self._latest.stamp_ns:
+            latest = self._latest
+            if (latest is not None and msg.epoch == latest.epoch and msg.seq <= latest.seq
+                    and msg.stamp_ns <= latest.stamp_ns):
+                self._service.count("sim_states_dropped")
                 return  # a duplicate or older tick
-            self._latest = msg
             if self._lockstep:
+                last = self._queued
+                if last is not None and msg.epoch == last.epoch and msg.seq != last.seq + 1:
+                    self._service.count("sim_states_dropped")
+                    return  # not the next tick of this world: lockstep answers every tick in order
+                if last is not None and msg.epoch != last.epoch:
+                    self._queue.clear()  # a new world: the old one's ticks will never be stepped
+                self._queued = msg
                 self._queue.append(msg)
+            self._latest = msg
+            if len(self._barriers) > 1000:  # ticks that never came (forged): keep the newest
+                for seq in sorted(self._barriers)[:-100]:
+                    del self._barriers[seq]
             self._cond.notify_all()
 
     def _open(self) -> None:
@@ -109,11 +147,17 @@ class SimBackend(Backend):
         with self._cond:
             msg = self._queue.popleft() if self._lockstep and self._queue else self._latest
             if self._lockstep and msg is not None:
+                if msg.seq not in self._barriers:
+                    self._service.count("sim_ticks_without_barrier")  # its LockstepTick was lost: names none
                 self._barrier = self._barriers.pop(msg.seq, None)
         assert msg is not None  # open() or wait_for_state() saw a state
         self._current = msg
         self._read_seq = msg.seq
         return msg.stamp_ns, np.asarray(msg.q), np.asarray(msg.qd)
+
+    def epoch(self) -> int | None:
+        msg = self._current
+        return None if msg is None else msg.epoch
 
     def _brake(self) -> None:
         msg = self._current
