@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -17,6 +18,9 @@ from runtime.bus import open_router, router_settings
 from runtime.bus_config import RouterConfig
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, build, bus_config, load_deployment
 from runtime.service import make_logger
+
+#: How long the router's session may take to close at the stop [s].
+CLOSE_TIMEOUT_S = 2.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,7 +56,15 @@ def main(argv: list[str] | None = None) -> int:
     log.info(f"ready listen={list(router.listen)} auth={bus.auth}")
     stop.wait()
     token.undeclare()
-    session.close()
+    # The router keeps no state: if closing its links hangs (peers closing theirs at the same time), it
+    # exits anyway after CLOSE_TIMEOUT_S instead of holding up the stop of the whole stack.
+    closer = threading.Thread(target=session.close, daemon=True)
+    closer.start()
+    closer.join(CLOSE_TIMEOUT_S)
+    if closer.is_alive():
+        log.warning(f"the session did not close within {CLOSE_TIMEOUT_S:g} s; exiting without it")
+        log.info("stopped")
+        os._exit(0)
     log.info("stopped")
     return 0
 

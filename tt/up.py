@@ -152,11 +152,21 @@ class Stack:
         return None
 
     def stop_all(self, timeout_s: float = 5.0) -> None:
-        for name in reversed(list(self.procs)):
+        """SIGTERM the services together, wait for them, then the router: a router closing while every
+        peer is still closing its links to it took more than 5 s now and then on a loaded machine."""
+        self._stop([n for n in reversed(list(self.procs)) if n != graph.ROUTER], timeout_s)
+        if graph.ROUTER in self.procs:
+            self._stop([graph.ROUTER], timeout_s)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def _stop(self, names: list[str], timeout_s: float) -> None:
+        for name in names:
             proc = self.procs[name]
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        for name in reversed(list(self.procs)):
+        for name in names:
             proc = self.procs[name]
             try:
                 proc.wait(timeout_s)
@@ -164,9 +174,6 @@ class Stack:
                 self.say("tt up", f"{name} did not stop within {timeout_s} s: killing pid {proc.pid}")
                 proc.kill()
                 proc.wait()
-        if self._log is not None:
-            self._log.close()
-            self._log = None
 
 
 def _positive_seconds(text: str) -> float:

@@ -20,6 +20,7 @@ from services.arm_model import load_arm_model
 from services.wam_driver.backends.fake import FakeBackend
 from services.wam_driver.config import DriverConfig
 from sim_bridge.pucks import PuckBus, PuckServer, serve_unix
+from tests.unit.barrett_rig import drive_arm
 
 from .bus_harness import Processes, free_port, session_when_up, wait_alive, write_config
 
@@ -46,15 +47,7 @@ class _Arm:
             time.sleep(0.002)
             now_ns = time.monotonic_ns()
             dt_ns, last_ns = min(now_ns - last_ns, 20_000_000), now_ns
-            tau = self.server.pucks.joint_torque()
-            if tau is None:
-                if self.arm.state == "active":
-                    self.arm.deactivate()
-                self.arm.set_state(self.arm.read().q, np.zeros(7))
-            else:
-                if self.arm.state == "open":
-                    self.arm.activate()
-                self.arm.write(tau)
+            drive_arm(self.arm, self.server.pucks.joint_torque())
             self.arm.advance(dt_ns)
             r = self.arm.read()
             self.server.tick(ArmState(stamp_ns=r.stamp_ns, seq=self.seq, q=r.q, qd=r.qd, tau_applied=np.zeros(7)))

@@ -306,7 +306,8 @@ def test_floods_of_bad_and_expensive_trajectories_and_a_new_epoch_do_not_stop_th
         # a forged arm state (seq 2^62, stamp 0) is dropped, not a fault
         forged = ArmState(stamp_ns=0, seq=2**62, q=q0, qd=np.zeros(7), tau_applied=np.zeros(7),
                           epoch=rec.arm[-1][1].epoch)
-        s.put(keys.SIM_WAM_STATE, encode(forged))
+        # (blocking: on a loaded machine a put of the default congestion control may be dropped on a full link)
+        s.put(keys.SIM_WAM_STATE, encode(forged), congestion_control=zenoh.CongestionControl.BLOCK)
         # (on this loaded machine sim_bridge itself may stall past the state timeout: those faults are not the
         # forged state's; a time fault would be)
         status = _wait_for(rec, lambda: next((m for _, m in reversed(rec.statuses)

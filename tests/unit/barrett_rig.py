@@ -27,6 +27,19 @@ _channels = itertools.count()
 ARM = load_arm_model()
 
 
+
+def drive_arm(arm: FakeBackend, tau: np.ndarray | None) -> None:
+    """Give the fake arm the pucks' joint torque [N m], or hold it where it is when they give none (idle
+    motors: the arm on its brakes)."""
+    if tau is None:
+        if arm.state == "active":
+            arm.deactivate()
+        arm.set_state(arm.read().q, np.zeros(7))
+    else:
+        if arm.state == "open":
+            arm.activate()
+        arm.write(tau)
+
 class PuckRig:
     """Pucks + arm + a host bus for the backend; close() when done."""
 
@@ -63,14 +76,7 @@ class PuckRig:
                 time.sleep(0.0005)
             answer = next(a for a in self.answers if a.seq == self.seq)
             tau = None if answer.brake else np.asarray(answer.tau)
-        if tau is None:
-            if self.arm.state == "active":
-                self.arm.deactivate()
-            self.arm.set_state(self.arm.read().q, np.zeros(7))
-        else:
-            if self.arm.state == "open":
-                self.arm.activate()
-            self.arm.write(tau)
+        drive_arm(self.arm, tau)
         self.arm.advance()
         self.seq += 1
         self.publish()
