@@ -149,7 +149,8 @@ class Service:
         self.session = open_session(bus, name) if session is None else session
         self._declared.append(self.session.declare_queryable(admin_counters_key(name), self._on_counters_query))
         self._token: zenoh.LivelinessToken | None = None
-        self._watch: LivelinessWatch | None = None
+        # from the start: its tokens arrive a moment after it is declared, and is_alive must not miss them
+        self._watch = LivelinessWatch(self.session, self)
 
     # ---- lifecycle -------------------------------------------------------------------------------------
     def ready(self, **fields: Any) -> None:
@@ -174,8 +175,7 @@ class Service:
             with contextlib.suppress(zenoh.ZError):  # already gone with a closing session
                 entity.undeclare()
         self._declared.clear()
-        if self._watch is not None:
-            self._watch.close()
+        self._watch.close()
         self.session.close()
         self.info("stopped", **self.counters())
 
@@ -228,8 +228,6 @@ class Service:
     # ---- counters and logs -----------------------------------------------------------------------------
     def is_alive(self, service: str) -> bool:
         """Whether `service` holds its liveliness token tt/alive/<service> (the service's LivelinessWatch)."""
-        if self._watch is None:
-            self._watch = LivelinessWatch(self.session, self)
         return self._watch.alive(service)
 
     def count(self, name: str, n: int = 1) -> None:
