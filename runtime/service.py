@@ -98,7 +98,8 @@ class LivelinessWatch:
         self._lock = threading.Lock()
         self.changed = threading.Event()
         self._subscriber: Any = None
-        declare = getattr(session.liveliness(), "declare_subscriber", None)
+        liveliness = getattr(session, "liveliness", None)
+        declare = None if liveliness is None else getattr(liveliness(), "declare_subscriber", None)
         self.watching = declare is not None
         if not self.watching:  # a session that cannot watch tokens (a test's recording session): say so
             if service is not None:
