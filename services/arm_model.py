@@ -174,7 +174,9 @@ def feedforward_torque(arm: ArmModel, q: np.ndarray, qd: np.ndarray, qdd: np.nda
     pool = arm.new_pool() if pool is None else pool
     q, qd, qdd = (np.asarray(x, dtype=np.float64) for x in (q, qd, qdd))
     tau = np.empty((q.shape[0], arm.model.nv))
-    if q.shape[0]:
+    if q.shape[0] == 1:  # the driver's tick: plain RNEA, the same numbers without the batch's OpenMP region
+        tau[0] = pin.rnea(arm.model, pool.getData(0), q[0], qd[0], qdd[0])
+    elif q.shape[0]:
         pin.rneaInParallel(1, pool, q.T, qd.T, qdd.T, tau.T)  # column-major views: no copies
     tau += arm.model.damping * qd
     return tau

@@ -21,6 +21,9 @@ def test_feedforward_torque_is_rnea_plus_damping_row_by_row(arm):
     np.testing.assert_array_equal(feedforward_torque(arm, q, qd, qdd, arm.new_pool()), want)
     np.testing.assert_array_equal(feedforward_torque(arm, q, qd, qdd), want)  # a pool of its own
     assert feedforward_torque(arm, q[:0], qd[:0], qdd[:0]).shape == (0, 7)
+    pool = arm.new_pool()  # one row (the driver's tick) takes plain RNEA: the same numbers as the batch
+    for k in range(3):
+        np.testing.assert_array_equal(feedforward_torque(arm, q[k:k + 1], qd[k:k + 1], qdd[k:k + 1], pool)[0], want[k])
 
 
 def test_quintic_feedforward_torque_is_that_of_the_evaluated_quintic(arm):
