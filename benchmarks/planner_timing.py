@@ -1,16 +1,19 @@
 """Planner timing: IK, one hit-plan attempt (goal + IK + trajectories + checks), and whole updates.
 
-    python benchmarks/planner_timing.py [--n 200] [--balls 20]
+    python benchmarks/planner_timing.py [--n 200] [--balls 20] [--clock wall|cpu]
 
 IK targets are forward kinematics of random postures around the comfort posture (a solution exists);
 hit attempts and updates use launcher-like serves flown by the planner's ball model, observed at 60 Hz.
-Medians, 99th percentiles and maxima in ms (shared machines are noisy: trust the medians).
+Medians, 99th percentiles and maxima in ms (shared machines are noisy: trust the medians). --clock cpu
+times the same calls by this thread's CPU time instead of the wall clock: on a machine shared with other
+work, time the thread spent preempted is not the planner's.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -25,6 +28,7 @@ from services.planner.ik import IKSolver
 from services.planner.trajectory_planner import JointState
 
 P_LAUNCH = np.array([0.0, 1.62, 0.10])  # the launcher's mouth (sim_bridge LauncherConfig)
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
 def stats(xs: list[float]) -> str:
@@ -46,7 +50,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=200, help="IK targets and hit attempts")
     parser.add_argument("--balls", type=int, default=20, help="served balls for the update timing")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="wall: time.perf_counter (default); cpu: this thread's CPU time")
     args = parser.parse_args()
+    clock = CLOCKS[args.clock]
     arm = load_arm_model()
     cfg = PlannerConfig()
     rng = np.random.default_rng(0)
@@ -56,9 +63,9 @@ def main() -> None:
     for _ in range(args.n):
         q = np.clip(ik.q_c + rng.uniform(-0.6, 0.6, 7), ik.lo, ik.hi)
         p, n = ik.fk(q)
-        t = time.perf_counter()
+        t = clock()
         res = ik.solve(p, n)
-        t_ik.append(time.perf_counter() - t)
+        t_ik.append(clock() - t)
         fails += not res.success
     print(f"IK (random reachable targets):   {stats(t_ik)}; failures {fails}")
 
@@ -71,12 +78,12 @@ def main() -> None:
         vhp = VirtualHittingPoint(cfg.y_vhp, c.p_WB, c.v_WB, round(0.38e9))
         for _ in range(4):
             target = cfg.goal.sample(rng)
-            t = time.perf_counter()
+            t = clock()
             gs.solve_goal(c.p_WB, c.v_WB, target, cfg.ball, cfg.goal_solver)
-            t_goal.append(time.perf_counter() - t)
-            t = time.perf_counter()
+            t_goal.append(clock() - t)
+            t = clock()
             ok += core.attempt_hit(0, start, vhp, target).ok
-            t_att.append(time.perf_counter() - t)
+            t_att.append(clock() - t)
     print(f"goal solver (drag shooting):     {stats(t_goal)}")
     print(f"hit attempt (goal+IK+traj+check): {stats(t_att)}; feasible {ok}/{len(t_att)}")
 
@@ -88,9 +95,9 @@ def main() -> None:
         for t_s, p in zip(tr.t, tr.p_WB, strict=True):
             stamp = round(t_s * 1e9)
             core.on_clock(stamp)
-            t = time.perf_counter()
+            t = clock()
             out = core.on_observation(stamp, p + rng.normal(0.0, 0.002, 3))
-            dt = time.perf_counter() - t
+            dt = clock() - t
             (t_plan if any(isinstance(o, JointTrajectory) for o in out) else t_upd).append(dt)
     print(f"update, no new trajectory:       {stats(t_upd)}")
     print(f"update that sent a trajectory:   {stats(t_plan)}")

@@ -9,7 +9,7 @@ what is declared here.
 
 A link may exist only in some profiles (`sim`: the simulated world and arm; `lab`: the real arm and
 cameras, no sim_bridge) or run modes (`realtime`, `lockstep`): the driver talks to the simulated arm over
-the bus only in `sim`, and the planner reads the sim clock only in realtime.
+the bus only in `sim`, and the planner listens to sim_bridge's status only in lockstep.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ VISION = Participant(
 PLANNER = Participant(
     "planner", "services.planner", "the paper's model: estimator, stages, hitting point, goal, IK, quintics",
     publishes=_links(keys.PLANNER_TRAJECTORY, keys.PLANNER_STATUS),
-    subscribes=_links(keys.VISION_BALL, keys.WAM_STATE, Link(keys.CLOCK, run_modes=("realtime",)),
+    subscribes=_links(keys.VISION_BALL, keys.WAM_STATE,
                       Link(keys.SIM_STATUS, profiles=("sim",), run_modes=("lockstep",))),
     lockstep_participant=True)
 
@@ -109,10 +109,7 @@ OPERATOR = Participant(
                       keys.VISION_BALL, keys.PLANNER_STATUS, keys.WAM_STATE))
 #: Subscriptions that nobody publishes in a profile, and what that means (tests/unit/test_graph_nodes.py holds
 #: every other subscription to a publisher).
-KNOWN_GAPS: dict[tuple[str, str], str] = {
-    ("lab", keys.CLOCK): "no process publishes a clock in the lab yet: the planner then skips no observation as "
-                         "stale and starts plans from their frames' stamps alone (planner.realtime_lead_ns is off)",
-}
+KNOWN_GAPS: dict[tuple[str, str], str] = {}
 #: The bus's router: started before the services; it carries no messages of its own.
 ROUTER = "router"
 LOCKSTEP_PARTICIPANTS: tuple[str, ...] = tuple(s.name for s in SERVICES if s.lockstep_participant)

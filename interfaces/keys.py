@@ -63,7 +63,7 @@ class Topic:
 
 TOPICS: tuple[Topic, ...] = (
     Topic(CLOCK, Clock, 500.0,
-          "sim time, one per control tick; in realtime the planner judges stale observations by it"),
+          "sim time, one per control tick (the tools and recordings follow the run by it)"),
     Topic(SIM_CAMERA_FRAME, CameraFrame, 60.0,
           "rendered image of camera <name>", name_field="camera"),
     Topic(SIM_CAMERA_CALIBRATION, CameraCalibration, 1.0,

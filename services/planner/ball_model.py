@@ -29,8 +29,11 @@ Model:
 
 Integration is classical RK4 with a fixed step (``params.dt``, 2 ms). The single-ball integrator works
 on Python floats, not numpy: for one ball it measured about 13x faster (2 us against 26 us per step),
-which is what keeps a 1 s prediction at about 1 ms. ``acceleration`` is the vectorised numpy form of
-the same law for callers with many velocities at once.
+which is what keeps a 1 s prediction at about 1 ms; without the Magnus term the step is inlined (the same
+operations, half the calls). ``propagate_with_jacobian`` steps the state on floats and evaluates the
+RK4 variational equations of all its steps in one batch of numpy operations (the same numbers as the
+per-step form, a quarter of the time). ``acceleration`` is the vectorised numpy form of the law for
+callers with many velocities at once.
 """
 
 from __future__ import annotations
@@ -217,6 +220,8 @@ class _Flight:
             self.mag = bool(np.any(w != 0.0))
             km = params.magnus_coeff
             self.mw = (km * float(w[0]), km * float(w[1]), km * float(w[2]))
+        if not self.mag:
+            self.rk4 = self._rk4_drag  # the same arithmetic with acc() inlined: 2x faster, bit for bit
 
     # -- the law ---------------------------------------------------------------------------------
     def acc(self, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
@@ -249,6 +254,54 @@ class _Flight:
             vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y),
             vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z),
         )
+
+    def _rk4_drag(self, s: _State, h: float) -> _State:
+        """rk4() without the Magnus term, acc() inlined (the same operations in the same order)."""
+        px, py, pz, vx, vy, vz = s
+        kd, g = self.kd, self.g
+        c = -kd * math.sqrt(vx * vx + vy * vy + vz * vz)
+        a1x, a1y, a1z = c * vx, c * vy, c * vz - g
+        hh = 0.5 * h
+        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
+        c = -kd * math.sqrt(v2x * v2x + v2y * v2y + v2z * v2z)
+        a2x, a2y, a2z = c * v2x, c * v2y, c * v2z - g
+        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
+        c = -kd * math.sqrt(v3x * v3x + v3y * v3y + v3z * v3z)
+        a3x, a3y, a3z = c * v3x, c * v3y, c * v3z - g
+        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
+        c = -kd * math.sqrt(v4x * v4x + v4y * v4y + v4z * v4z)
+        a4x, a4y, a4z = c * v4x, c * v4y, c * v4z - g
+        h6 = h / 6.0
+        return (
+            px + h6 * (vx + 2.0 * (v2x + v3x) + v4x),
+            py + h6 * (vy + 2.0 * (v2y + v3y) + v4y),
+            pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z),
+            vx + h6 * (a1x + 2.0 * (a2x + a3x) + a4x),
+            vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y),
+            vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z),
+        )
+
+    def rk4_stages(self, s: _State, h: float) -> tuple[_State, tuple[float, ...]]:
+        """rk4(s, h) and its four stage velocities (v, v2, v3, v4) flat, for the Jacobian (rk4_jac's)."""
+        px, py, pz, vx, vy, vz = s  # rk4's arithmetic, operation for operation
+        a1x, a1y, a1z = self.acc(vx, vy, vz)
+        hh = 0.5 * h
+        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
+        a2x, a2y, a2z = self.acc(v2x, v2y, v2z)
+        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
+        a3x, a3y, a3z = self.acc(v3x, v3y, v3z)
+        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
+        a4x, a4y, a4z = self.acc(v4x, v4y, v4z)
+        h6 = h / 6.0
+        s1 = (
+            px + h6 * (vx + 2.0 * (v2x + v3x) + v4x),
+            py + h6 * (vy + 2.0 * (v2y + v3y) + v4y),
+            pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z),
+            vx + h6 * (a1x + 2.0 * (a2x + a3x) + a4x),
+            vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y),
+            vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z),
+        )
+        return s1, (vx, vy, vz, v2x, v2y, v2z, v3x, v3y, v3z, v4x, v4y, v4z)
 
     def over_table(self, s: _State) -> bool:
         return abs(s[0]) <= self.hx and abs(s[1]) <= self.hy
@@ -488,15 +541,57 @@ def propagate_with_jacobian(
     fl = _Flight(params, spin_W)
     s = _state(p_WB, v_WB)
     n, rem = _n_steps(duration, fl.h)
-    Phi = np.eye(6)
+    steps = [fl.h] * n + ([rem] if rem else [])
+    stages: list[float] = []  # the RK4 stage velocities of every step, flat (4 x 3 per step)
+    through_contact: dict[int, np.ndarray] = {}  # step index -> its Jacobian, where a contact may happen
     bounces: list[np.ndarray] = []
-    for h in [fl.h] * n + ([rem] if rem else []):
-        s, M, c = fl.step_jac(s, h)
-        Phi = M @ Phi
-        if c is not None:
-            bounces.append(np.array(c.s_in[0:3]))
+    r = fl.r
+    hx, hy = fl.hx + 0.05, fl.hy + 0.05  # a step moves the ball < 5 cm: beyond that, no contact this step
+    for k, h in enumerate(steps):
+        s1, v = fl.rk4_stages(s, h)  # = step(s, h) unless the centre is at or goes below z = r over the table
+        if fl.table and (s[2] < r or s1[2] < r) and abs(s[0]) <= hx and abs(s[1]) <= hy:
+            # a contact may happen: step_jac decides (numpy, rare)
+            s1, through_contact[k], c = fl.step_jac(s, h)
+            if c is not None:
+                bounces.append(np.array(c.s_in[0:3]))
+        stages.extend(v)
+        s = s1
+    Phi = np.eye(6)
+    if steps:
+        M = _rk4_jacobians(fl, np.array(stages).reshape(len(steps), 4, 3), steps)
+        for k in range(len(steps)):
+            Phi = through_contact.get(k, M[k]) @ Phi
     p, v = _pv(s)
     return p, v, Phi, bounces
+
+
+def _rk4_jacobians(fl: _Flight, V: np.ndarray, steps: list[float]) -> np.ndarray:
+    """rk4_jac's derivative d s1 / d s (m, 6, 6) of m free-flight steps from their stage velocities V (m, 4, 3).
+
+    The same variational RK4 as _Flight.rk4_jac (exact derivative of the discrete map), evaluated for
+    all steps in a handful of batched operations instead of ~30 small numpy calls per step.
+    """
+    h = np.array(steps)[:, None]
+    speed = np.sqrt(np.sum(V * V, axis=-1))[..., None, None]
+    eye = np.eye(3)
+    moving = speed > 1e-12
+    J = -fl.kd * (speed * eye + V[..., :, None] * V[..., None, :] / np.where(moving, speed, 1.0))
+    J = np.where(moving, J, 0.0)
+    if fl.mag:
+        wx, wy, wz = fl.mw
+        J = J + np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    J1, J2, J3, J4 = J[:, 0], J[:, 1], J[:, 2], J[:, 3]
+    hb = h[:, :, None]
+    d2 = eye + 0.5 * hb * J1
+    J2d2 = J2 @ d2
+    d3 = eye + 0.5 * hb * J2d2
+    J3d3 = J3 @ d3
+    d4 = eye + hb * J3d3
+    M = np.zeros((len(steps), 6, 6))
+    M[:, 0:3, 0:3] = eye
+    M[:, 0:3, 3:6] = (hb / 6.0) * (eye + 2.0 * (d2 + d3) + d4)
+    M[:, 3:6, 3:6] = eye + (hb / 6.0) * (J1 + 2.0 * (J2d2 + J3d3) + J4 @ d4)
+    return M
 
 
 def predict_trajectory(
@@ -590,6 +685,8 @@ def _outgoing(
     h = fl.h
     r = fl.r
     floor = fl.params.floor_z + r
+    if not fl.table:
+        return _outgoing_free(fl, s, t_max, want_net)
     net = None
     land = None
     bounces = 0
@@ -608,6 +705,35 @@ def _outgoing(
                 sc = fl.rk4(s, tau)
                 land = (elapsed + tau, _Contact(tau, sc, fl.bounce(sc)))
         bounces += c is not None
+        s = s1
+        elapsed += h
+        if land is not None and (net is not None or not want_net):
+            break
+        if s1[2] < floor:
+            break
+    return net, land
+
+
+def _outgoing_free(
+    fl: _Flight, s: _State, t_max: float, want_net: bool
+) -> tuple[tuple[float, _State, int] | None, tuple[float, _Contact] | None]:
+    """_outgoing without the table (shooting's flights): the same steps and events, no step() per step."""
+    h = fl.h
+    r = fl.r
+    floor = fl.params.floor_z + r
+    rk4 = fl.rk4
+    net = None
+    land = None
+    elapsed = 0.0
+    for _ in range(math.ceil(t_max / h)):
+        s1 = rk4(s, h)
+        if net is None and s[1] < 0.0 <= s1[1]:
+            tau = fl.plane_time(s, s1, h, 1, 0.0, with_contact=False)
+            net = (elapsed + tau, rk4(s, tau) if tau > 0.0 else s, 0)
+        if land is None and s[2] >= r > s1[2]:
+            tau = fl.plane_time(s, s1, h, 2, r, with_contact=False)
+            sc = rk4(s, tau)
+            land = (elapsed + tau, _Contact(tau, sc, fl.bounce(sc)))
         s = s1
         elapsed += h
         if land is not None and (net is not None or not want_net):

@@ -51,7 +51,7 @@ class PlannerConfig:
     lost_timeout_ns: int = 250_000_000  # no accepted observation for this long: ball lost
     # -- timing of the plans ---------------------------------------------------------------------
     latency_ns: int = 5_000_000  # processing latency: a trajectory starts >= observation stamp + this
-    #: ... and >= the latest known time (the sim clock in realtime) + this [ns]: a frame that reaches the
+    #: ... and >= the latest known time (the newest arm state in realtime) + this [ns]: a frame that reaches the
     #: planner late gets a later start, one that comes on time does not (0: off, as lockstep needs)
     min_lead_ns: int = 0
     future_tolerance_ns: int = 50_000_000  # observations later than the latest known time + this are refused
@@ -66,7 +66,7 @@ class PlannerConfig:
     # -- goal (paper 3.2) --------------------------------------------------------------------------
     racket_contact_offset: float = 0.027  # [m] racket centre behind the ball centre at contact: r_ball + face
     max_goal_tries: int = 3  # rounds over the planes (a fresh goal target each) for a first plan
-    max_attempts_per_update: int = 1  # hit-plan attempts (goal + IK + checks, ~7 ms each) per observation
+    max_attempts_per_update: int = 1  # hit-plan attempts (goal + IK + checks, ~3 ms each) per observation
     zero_tilt_rate: bool = True  # ask zero angular velocity of the normal at the hit
     #: [rad] the driver follows a sent trajectory when its desired posture is within this of it (the driver's
     #: own splice tolerance, wam_driver.splice_q_tol_rad)
@@ -130,7 +130,7 @@ class PlannerNodeConfig:
     model_path: str = str(DEFAULT_WAM_MJCF)  #: arm MJCF (by path: no sim_bridge in the lab)
     #: lockstep: wait this long for the driver's state of a frame's tick [s]
     arm_state_timeout_s: float = field(default=10.0, metadata=bounds(gt=0.0, le=3600.0))
-    #: Realtime: trajectories also start >= the sim clock when planning begins + this (the core's
+    #: Realtime: trajectories also start >= the newest arm state's stamp when planning begins + this (the core's
     #: min_lead_ns) [ns]. Rendering, vision and transport take real time there, so a frame can reach the
     #: planner late; a plan started only latency_ns after it would reach the driver after its start, be
     #: spliced off the plan it was made for, and be refused.

@@ -120,13 +120,14 @@ class PlannerCore:
         self.fsm = StageMachine(config)
         self.ik = IKSolver(arm, config.ik)
         self.trajectories = TrajectoryPlanner(arm, config.checks, config.posture_speed, config.min_move_s)
+        self._shooting = goal_solver.ShootingMemory()  # the goal solver's warm start (its last converged shot)
         self.counters = PlannerCounters()
         self._traj: JointTrajectory | None = None  # last trajectory sent (the one new plans splice onto)
         self._sent: deque[JointTrajectory] = deque(maxlen=8)  # recent trajectories, oldest first
         self._going_to: str | None = None  # what the last trajectory does: 'awaiting', 'preparation', 'hit'
         self._seq = 0
         self._last_obs_ns: int | None = None
-        self._latest_ns: int | None = None  # latest time known from arm states and the clock
+        self._latest_ns: int | None = None  # latest time known from arm states and on_clock
         self._arm: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp_ns, q, qd) measured
         self._last_seen_ns: int | None = None
         self._plane_cursor = 0  # next virtual hitting plane to try for a first plan
@@ -180,7 +181,8 @@ class PlannerCore:
         self._traj = followed
 
     def on_clock(self, stamp_ns: int) -> None:
-        """The current time (tt/clock in simulation), for refusing observations from the future."""
+        """The latest known time (the node passes the newest arm state's stamp): for refusing observations
+        from the future and, with min_lead_ns, for the start of a plan. Time only moves forward."""
         self._advance_time(_as_stamp(stamp_ns))
 
     def on_observation(self, stamp_ns: int, p_WB: ArrayLike | None) -> list[PlannerOutput]:
@@ -388,7 +390,7 @@ class PlannerCore:
                     q_warm: np.ndarray | None = None) -> HitAttempt:
         """Goal -> IK -> hitting joint velocity -> hitting + finishing quintics -> limit checks."""
         cfg = self.config
-        goal = goal_solver.solve_goal(vhp.p_WB, vhp.v_WB, target, cfg.ball, cfg.goal_solver)
+        goal = goal_solver.solve_goal(vhp.p_WB, vhp.v_WB, target, cfg.ball, cfg.goal_solver, memory=self._shooting)
         if not goal.feasible:
             return HitAttempt(False, f"goal: {goal.reason}", vhp, target, goal)
         if not (goal.clears_net and goal.lands_on_table and goal.clears_table_end):

@@ -5,7 +5,9 @@ From the virtual hitting point p_e, the incoming ball velocity I and a chosen re
 (x_b, y_b) on the opponent's court, net-crossing height z_n), compute
 
 1. the desired outgoing ball velocity O: the drag-free closed form (the paper's eq. (1), corrected),
-   then shooting through ball_model with drag, the same flight model the estimator uses;
+   then shooting through ball_model with drag, the same flight model the estimator uses (iterations on
+   a 20 ms step, the answer flown and accepted on the model's own step; warm-started from the caller's
+   last shot when it passes a ShootingMemory);
 2. the racket normal n = (O - I)/|O - I| (eq. (2)) and the racket speed along n from eq. (3),
    v = (O.n + eps_R I.n) / (1 + eps_R).
 
@@ -16,7 +18,7 @@ the playing surface), so the centre is at z_t = ball radius when it touches the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -32,6 +34,7 @@ __all__ = [
     "GoalTarget",
     "Infeasible",
     "InfeasibleGoalError",
+    "ShootingMemory",
     "ShootingResult",
     "dragfree_outgoing_velocity",
     "mirror_law",
@@ -115,6 +118,14 @@ class GoalSolverConfig:
     tol: float = 1e-6  # [m] stop when net-height and bounce-point residuals are all below this
     max_iter: int = 12
     t_max: float = 3.0  # [s] flight time budget for one shot
+    # [s] RK4 step of the shooting's iterations (0: the model's dt throughout). The iterations only aim;
+    # the answer is flown with the model's own step and must meet tol there. At 20 ms the flight differs
+    # from the 2 ms one by < 1e-7 m, so the one exact flight almost always confirms (10x fewer steps).
+    coarse_dt: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not (self.tol > 0 and self.max_iter > 0 and self.t_max > 0 and self.coarse_dt >= 0):
+            raise ValueError("GoalSolverConfig: tol, max_iter, t_max must be > 0 and coarse_dt >= 0")
 
 
 _DEFAULT_PARAMS = BallModelParams()
@@ -167,6 +178,23 @@ class ShootingResult:
     t_bounce: float  # [s] from the hit to the ball centre reaching z = r
 
 
+@dataclass
+class ShootingMemory:
+    """The last converged shot's aim-off u - target and secant matrix J: where the next shot starts.
+
+    Successive shots of one planner (the next goal target, the hitting point moved by one observation)
+    need almost the same aim-off and Jacobian, so starting there saves most of Broyden's iterations.
+    Held by the caller (PlannerCore) and updated by solve_goal: deterministic for a given call sequence.
+    """
+
+    offset: np.ndarray | None = None  # u - (z_n, x_b, y_b) [m]
+    J: np.ndarray | None = None  # d miss / d u (3x3) [-]
+
+
+_Flown = tuple[np.ndarray, np.ndarray, float, float, tuple | None, tuple | None]
+"""(O_W [m/s], miss (z_net - z_n, x - x_b, y - y_b) [m], t_net [s], t_land [s], raw net, raw land)"""
+
+
 def _shot_residual(
     p_e: np.ndarray,
     O_W: np.ndarray,
@@ -181,6 +209,109 @@ def _shot_residual(
         return None
     res = np.array([net.p_WB[2] - target.z_n, land.p_WB[0] - target.x_b, land.p_WB[1] - target.y_b])
     return res, net.t, land.t
+
+
+def _broyden(fly, u: np.ndarray, J: np.ndarray, first: _Flown, tol: float, max_iter: int):
+    """Broyden's secant method on the virtual target u from (u, J) and its flight; see shoot_outgoing_velocity.
+
+    Returns (u, J, the last accepted flight, iterations).
+    """
+    res = first[1]
+    best = first
+    it = 0
+    eye = np.eye(3)
+    while it < max_iter and np.max(np.abs(res)) > tol:
+        it += 1
+        try:
+            du = -np.linalg.solve(J, res)
+        except np.linalg.LinAlgError:
+            J, du = eye.copy(), -res
+        lam, trial = 1.0, None
+        norm_res = np.linalg.norm(res)
+        for _ in range(6):
+            trial = fly(u + lam * du)
+            if trial is not None and np.linalg.norm(trial[1]) < norm_res:
+                break
+            trial = None
+            lam *= 0.5
+        if trial is None:
+            if np.array_equal(J, eye):
+                break
+            J = eye.copy()  # the secant model went bad: restart from "aim off by the miss"
+            continue
+        step = lam * du
+        res_new = trial[1]
+        J = J + np.outer(res_new - res - J @ step, step) / float(step @ step)  # Broyden's good update
+        u, res, best = u + step, res_new, trial
+    return u, J, best, it
+
+
+def _shoot(
+    p_e: ArrayLike,
+    target: GoalTarget,
+    params: BallModelParams,
+    config: GoalSolverConfig,
+    spin_W: ArrayLike | None,
+    memory: ShootingMemory | None = None,
+) -> tuple[ShootingResult, tuple | None, tuple | None]:
+    """shoot_outgoing_velocity, plus the raw table-free flight (net, land) of the answer at the model's dt.
+
+    With memory, the iterations start from its aim-off and secant matrix (else from u = target, J = I,
+    which is also the fallback when that start does not converge), and a converged shot is stored there.
+    """
+    p = np.asarray(p_e, dtype=float).reshape(3)
+    goal = np.array([target.z_n, target.x_b, target.y_b])
+    s0 = (float(p[0]), float(p[1]), float(p[2]))
+
+    def flyer(model: BallModelParams):
+        fl = ball_model._Flight(model, spin_W, table=False)
+
+        def fly(u: np.ndarray) -> _Flown | None:
+            try:
+                O_W, _ = dragfree_outgoing_velocity(p, u[1], u[2], u[0], g=params.g, z_t=params.ball_radius)
+            except InfeasibleGoalError:
+                return None
+            net, land = ball_model._outgoing(fl, (*s0, float(O_W[0]), float(O_W[1]), float(O_W[2])), config.t_max)
+            if net is None or land is None:
+                return None
+            z_net = net[1][2]
+            c = land[1].s_in
+            res = np.array([z_net - target.z_n, c[0] - target.x_b, c[1] - target.y_b])
+            return O_W, res, net[0], land[0], net, land
+        return fly
+
+    fly = flyer(params)
+    nan = np.full(3, np.nan)
+    failed = ShootingResult(nan, nan, 0, False, math.nan, math.nan), None, None
+    u, J, it = goal.copy(), np.eye(3), 0
+    starts = [(goal.copy(), np.eye(3))]
+    if memory is not None and memory.offset is not None and memory.J is not None:
+        starts.insert(0, (goal + memory.offset, memory.J.copy()))
+    if config.coarse_dt > params.dt:
+        coarse = flyer(replace(params, dt=config.coarse_dt))
+        for u0, J0 in starts:
+            first = coarse(u0)
+            if first is None:
+                continue
+            u_c, J_c, last, it_c = _broyden(coarse, u0, J0, first, 0.5 * config.tol, config.max_iter)
+            it += it_c
+            if np.max(np.abs(last[1])) <= 0.5 * config.tol:
+                u, J = u_c, J_c
+                break
+    elif len(starts) > 1:
+        u, J = starts[0]
+    first = fly(u)
+    if first is None and not np.array_equal(u, goal):  # that start does not fly at the model's step: cold
+        u, J = goal.copy(), np.eye(3)
+        first = fly(u)
+    if first is None:
+        return failed
+    u, J, last, it_x = _broyden(fly, u, J, first, config.tol, config.max_iter)
+    O_W, res, t_net, t_land, net, land = last
+    converged = bool(np.max(np.abs(res)) <= config.tol)
+    if converged and memory is not None:
+        memory.offset, memory.J = u - goal, J
+    return ShootingResult(O_W, res, it + it_x, converged, t_net, t_land), net, land
 
 
 def shoot_outgoing_velocity(
@@ -200,50 +331,35 @@ def shoot_outgoing_velocity(
     flights (measured over 3000 random and 64 corner goals of the default distribution, to 1 um).
     Steps are halved until the miss decreases. The flight ignores the table so the miss is smooth
     (bounce = first descent of the centre to z = r); solve_goal checks the result with the table.
+
+    The iterations fly with config.coarse_dt (to tol / 2); the answer is then flown with the model's
+    step, and Broyden goes on from there (with the coarse secant matrix) until that flight meets tol.
     """
-    p = np.asarray(p_e, dtype=float).reshape(3)
-    goal = np.array([target.z_n, target.x_b, target.y_b])
+    return _shoot(p_e, target, params, config, spin_W)[0]
 
-    def fly(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
-        try:
-            O_W, _ = dragfree_outgoing_velocity(p, u[1], u[2], u[0], g=params.g, z_t=params.ball_radius)
-        except InfeasibleGoalError:
-            return None
-        f = _shot_residual(p, O_W, target, params, config, spin_W)
-        return None if f is None else (O_W, f[0], f[1], f[2])
 
-    u = goal.copy()
-    first = fly(u)
-    if first is None:
-        nan = np.full(3, np.nan)
-        return ShootingResult(nan, nan, 0, False, math.nan, math.nan)
-    O_W, res, t_net, t_land = first
-    J = np.eye(3)
-    it = 0
-    while it < config.max_iter and np.max(np.abs(res)) > config.tol:
-        it += 1
-        try:
-            du = -np.linalg.solve(J, res)
-        except np.linalg.LinAlgError:
-            J, du = np.eye(3), -res
-        lam, trial = 1.0, None
-        for _ in range(6):
-            trial = fly(u + lam * du)
-            if trial is not None and np.linalg.norm(trial[1]) < np.linalg.norm(res):
-                break
-            trial = None
-            lam *= 0.5
-        if trial is None:
-            if np.array_equal(J, np.eye(3)):
-                break
-            J = np.eye(3)  # the secant model went bad: restart from "aim off by the miss"
-            continue
-        step = lam * du
-        O_W, res_new, t_net, t_land = trial
-        J = J + np.outer(res_new - res - J @ step, step) / float(step @ step)  # Broyden's good update
-        u, res = u + step, res_new
-    converged = bool(np.max(np.abs(res)) <= config.tol)
-    return ShootingResult(O_W, res, it, converged, t_net, t_land)
+def _table_flight(p: np.ndarray, net: tuple | None, land: tuple | None,
+                  params: BallModelParams) -> tuple[tuple | None, tuple | None] | None:
+    """The flight with the table (net, first contact) from the table-free one, when the two are the same.
+
+    They are step for step until the centre first descends to z = r: if the ball starts above that,
+    crosses the net plane in an earlier step (above z = r) and that descent is over the table, it is
+    the first table contact and the flight with the table has the same net crossing and contact.
+    None otherwise (then the caller flies with the table).
+    """
+    r = params.ball_radius
+    if net is None or land is None or not p[2] >= r:
+        return None
+    t_net, s_net, _ = net
+    t_land, c = land
+    # the net crossing a step or more before the descent (times are k h + tau, tau in [0, h]), and 5 cm
+    # above z = r there, so no sub-step of the crossing's Newton search can touch the table either
+    if not (s_net[2] >= r + 0.05 and t_net + 1.5 * params.dt < t_land):
+        return None
+    sc = c.s_in
+    if not (abs(sc[0]) <= params.half_width and abs(sc[1]) <= params.half_length):
+        return None
+    return net, land
 
 
 def racket_normal(O_W: ArrayLike, I_W: ArrayLike) -> np.ndarray:
@@ -359,11 +475,16 @@ def solve_goal(
     params: BallModelParams = _DEFAULT_PARAMS,
     config: GoalSolverConfig = _DEFAULT_CONFIG,
     spin_W: ArrayLike | None = None,
+    memory: ShootingMemory | None = None,
 ) -> Goal:
     """Goal parameters (O, racket normal and velocity, times, checks) for one hit; never raises.
 
+    The net and bounce checks fly O with the table once; when the shooting's last flight (without the
+    table) is provably the same flight up to the first bounce, it is reused (_table_flight).
+
     p_e: virtual hitting point in W [m]; I_W: incoming ball velocity there [m/s]; target: where the return
     should go. The residual and the flags are from flying O through the full model (with the table).
+    memory: the caller's ShootingMemory (warm start of the shooting, updated here), or None.
     """
     p = np.asarray(p_e, dtype=float).reshape(3)
     Iv = np.asarray(I_W, dtype=float).reshape(3)
@@ -375,8 +496,10 @@ def solve_goal(
         )
     except InfeasibleGoalError as e:
         return _infeasible(p, Iv, target, e.reason, e.detail)
+    raw = None
     if config.drag_correction:
-        shot = shoot_outgoing_velocity(p, target, params, config, spin_W)
+        shot, net_free, land_free = _shoot(p, target, params, config, spin_W, memory)
+        raw = _table_flight(p, net_free, land_free, params)
         if not shot.converged:
             detail = f"residual {shot.residual} m after {shot.iterations} iterations"
             return _infeasible(p, Iv, target, Infeasible.NO_CONVERGENCE, detail, O_df, t_b)
@@ -388,8 +511,10 @@ def solve_goal(
     except InfeasibleGoalError as e:
         return _infeasible(p, Iv, target, e.reason, e.detail, O_df, t_b)
     v = racket_speed(O_W, Iv, n, config.racket_restitution)
-    net = ball_model.find_net_crossing(p, O_W, 0.0, params, config.t_max, spin_W)
-    bounce = ball_model.find_bounce(p, O_W, 0.0, params, config.t_max, spin_W)
+    if raw is None:  # one flight with the table for both (find_net_crossing and find_bounce fly the same)
+        raw = ball_model._outgoing(ball_model._Flight(params, spin_W), ball_model._state(p, O_W), config.t_max)
+    net = None if raw[0] is None else ball_model._net_crossing(raw[0], 0.0, params)
+    bounce = None if raw[1] is None else ball_model._bounce(raw[1], 0.0)
     residual = np.full(3, np.nan)
     if net is not None and bounce is not None:
         residual = np.array([net.p_WB[2] - target.z_n, bounce.p_WB[0] - target.x_b, bounce.p_WB[1] - target.y_b])

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
+from scipy.linalg.lapack import dposv as _dposv
 
 from services.arm_model import ArmModel
 
@@ -37,6 +38,7 @@ __all__ = [
     "IKSolver",
     "hit_joint_velocity",
     "normal_basis",
+    "racket_reach",
 ]
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -133,6 +135,8 @@ class IKSolver:
         self.q_c = np.asarray(c.q_comfort, dtype=float)
         self.w = np.asarray(c.weights, dtype=float)
         self.w_inv = 1.0 / self.w
+        self._unit_weights = bool(np.all(self.w == 1.0))  # then W^-1 J = J: one product less per step
+        self._damping_eye = c.damping**2 * np.eye(5)  # the 5-D task's lambda^2 I
         self.lo = arm.q_min + c.limit_margin
         self.hi = arm.q_max - c.limit_margin
         if np.any(self.lo >= self.hi):
@@ -140,15 +144,8 @@ class IKSolver:
         if np.any(self.q_c < self.lo) or np.any(self.q_c > self.hi):
             raise ValueError("q_comfort is outside the joint limits less the margin")
         self._data = arm.new_data()  # scratch, so that solves allocate little
-        model = arm.model
-        d = self._data
-        # Shoulder = origin of DH frame 1 (= frame 0: d1 = a1 = 0), where the axes of joints 1 and 2
-        # meet; wrist centre = origin of DH frame 5. The reach from the shoulder gives a quick, explained
-        # out-of-reach answer.
-        self._wrist_frame = model.getFrameId("wam_link5", pin.FrameType.BODY)
-        pin.framesForwardKinematics(model, d, self.q_c)
-        self.p_shoulder_W = d.oMf[model.getFrameId("wam_link1", pin.FrameType.BODY)].translation.copy()
-        self.max_reach = self._max_reach()
+        # the reach from the shoulder gives a quick, explained out-of-reach answer (racket_reach)
+        self.p_shoulder_W, self.max_reach = racket_reach(arm, self.q_c)
 
     # -- public ----------------------------------------------------------------------------------
     def fk(self, q: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -223,24 +220,6 @@ class IKSolver:
         return pin.getFrameJacobian(self.arm.model, d, self.arm.racket_frame, _LWA).copy()
 
     # -- internals -------------------------------------------------------------------------------
-    def _max_reach(self) -> float:
-        """Upper bound of the racket centre's distance from the shoulder [m].
-
-        The shoulder-to-wrist-centre distance depends on the elbow angle q4 only, and the racket centre
-        is a fixed distance from the wrist centre: maximise the first over q4 and add the second.
-        """
-        model = self.arm.model
-        d = self._data
-        best = 0.0
-        for q4 in np.linspace(self.arm.q_min[3], self.arm.q_max[3], 401):
-            q = np.zeros(7)
-            q[3] = q4
-            pin.framesForwardKinematics(model, d, q)
-            best = max(best, float(np.linalg.norm(d.oMf[self._wrist_frame].translation - self.p_shoulder_W)))
-        wrist_to_racket = float(np.linalg.norm(d.oMf[self.arm.racket_frame].translation
-                                               - d.oMf[self._wrist_frame].translation))
-        return best + wrist_to_racket + 1e-3
-
     def _seeds(self, q_warm: ArrayLike | None) -> list[tuple[str, np.ndarray]]:
         seeds: list[tuple[str, np.ndarray]] = []
         if q_warm is not None:
@@ -272,21 +251,39 @@ class IKSolver:
         e_p = e_n = math.inf
         it = 0
         history: list[float] = []
+        px, py, pz = p.tolist()
+        n0, n1, n2 = n.tolist()
+        J = np.empty((5, 7))
         for it in range(1, c.max_iter + 1):  # noqa: B007 -- it is the count returned
             pin.computeJointJacobians(model, d, q)
             pin.updateFramePlacements(model, d)
-            X = d.oMf[arm.racket_frame]
             J6 = pin.getFrameJacobian(model, d, arm.racket_frame, _LWA)
-            n_cur = X.rotation[:, 2]
-            dp = p - X.translation
-            rot, e_n = _rotation_error(n_cur, n)
-            e_p = math.sqrt(float(dp @ dp))
-            a, b = normal_basis(n_cur)
-            J = np.vstack([J6[0:3], a @ J6[3:6], b @ J6[3:6]])
-            e = np.concatenate([dp, [a @ rot, b @ rot]])
-            dq = self._step(J, e, q)
-            q = np.clip(q + dq, self.lo, self.hi)
-            if e_p < 0.1 * c.tol_p and e_n < 0.1 * c.tol_n and float(np.max(np.abs(dq))) < c.tol_step:
+            # the task error and the tilt axes on floats (the numpy forms cost ~1 us per call, 3x3 at a time)
+            (_, _, nx, tx), (_, _, ny, ty), (_, _, nz, tz), _ = d.oMf[arm.racket_frame].homogeneous.tolist()
+            dpx, dpy, dpz = px - tx, py - ty, pz - tz
+            e_p = math.sqrt(dpx * dpx + dpy * dpy + dpz * dpz)
+            wx, wy, wz = ny * n2 - nz * n1, nz * n0 - nx * n2, nx * n1 - ny * n0  # n_cur x n
+            sw = math.sqrt(wx * wx + wy * wy + wz * wz)
+            e_n = math.atan2(sw, nx * n0 + ny * n1 + nz * n2)
+            if sw < 1e-12:
+                rot = _rotation_error(np.array([nx, ny, nz]), n)[0].tolist()
+            else:
+                k = e_n / sw
+                rot = [wx * k, wy * k, wz * k]
+            if abs(nx) < 0.9:  # a = n_cur x e_x, else n_cur x e_y (normal_basis)
+                ax, ay, az = 0.0, nz, -ny
+            else:
+                ax, ay, az = -nz, 0.0, nx
+            na = math.sqrt(ax * ax + ay * ay + az * az)
+            ax, ay, az = ax / na, ay / na, az / na
+            bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
+            J[0:3] = J6[0:3]
+            J[3:5] = np.array([[ax, ay, az], [bx, by, bz]]) @ J6[3:6]
+            e = np.array([dpx, dpy, dpz, ax * rot[0] + ay * rot[1] + az * rot[2],
+                          bx * rot[0] + by * rot[1] + bz * rot[2]])
+            dq, size = self._step(J, e, q)
+            q = np.minimum(np.maximum(q + dq, self.lo), self.hi)  # np.clip's result, at a third of its cost
+            if e_p < 0.1 * c.tol_p and e_n < 0.1 * c.tol_n and size < c.tol_step:
                 break
             # a seed that stalls far from the task (a limit or an unreachable orientation) is given up
             history.append(e_p + 0.1 * e_n)
@@ -298,8 +295,8 @@ class IKSolver:
         e_n = _rotation_error(n_fin, n)[1]
         return q, e_p, e_n, it
 
-    def _step(self, J: np.ndarray, e: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Step of the linearised problem min |q + dq - q_c|_W s.t. J dq = e, within the limits.
+    def _step(self, J: np.ndarray, e: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
+        """Step of the linearised problem min |q + dq - q_c|_W s.t. J dq = e, within the limits, and max |dq|.
 
         Closed form dq = r + W^-1 J^T (J W^-1 J^T + lambda^2 I)^-1 (e - J r), r = q_c - q. A joint that
         the step pushes past a limit is fixed there (its step is what reaches the limit) and the rest
@@ -307,28 +304,70 @@ class IKSolver:
         """
         lam2 = self.config.damping**2
         r = self.q_c - q
-        free = np.ones(7, dtype=bool)
-        dq = np.zeros(7)
-        for _ in range(4):
+        # round 0, every joint free, without masks (most steps end here or after one more round)
+        Jw = J if self._unit_weights else J * self.w_inv
+        A = Jw @ J.T
+        A += self._damping_eye  # + lambda^2 I
+        dq = r + Jw.T @ _spd_solve(A, e - J @ r)
+        free = None
+        for rnd in range(4):
+            q_new = q + dq
+            low, high = q_new < self.lo, q_new > self.hi
+            if free is None:
+                if not (low.any() or high.any()):
+                    break
+                free = np.ones(7, dtype=bool)
+            else:
+                low &= free
+                high &= free
+                if not (low.any() or high.any()):
+                    break
+            dq[low] = self.lo[low] - q[low]
+            dq[high] = self.hi[high] - q[high]
+            free &= ~(low | high)
+            if not free.any() or rnd == 3:
+                break
             Jf = J[:, free]
             wi = self.w_inv[free]
             rf = r[free]
             e_free = e - J[:, ~free] @ dq[~free]
-            A = (Jf * wi) @ Jf.T + lam2 * np.eye(J.shape[0])
-            dq[free] = rf + wi * (Jf.T @ np.linalg.solve(A, e_free - Jf @ rf))
-            q_new = q + dq
-            low, high = free & (q_new < self.lo), free & (q_new > self.hi)
-            if not (low.any() or high.any()):
-                break
-            dq[low] = self.lo[low] - q[low]
-            dq[high] = self.hi[high] - q[high]
-            free &= ~(low | high)
-            if not free.any():
-                break
-        biggest = float(np.max(np.abs(dq)))
+            A = (Jf * wi) @ Jf.T
+            A.flat[:: A.shape[0] + 1] += lam2
+            dq[free] = rf + wi * (Jf.T @ _spd_solve(A, e_free - Jf @ rf))
+        biggest = float(np.abs(dq).max())
         if biggest > self.config.max_step:
             dq *= self.config.max_step / biggest
-        return dq
+            biggest = self.config.max_step
+        return dq, biggest
+
+
+def racket_reach(arm: ArmModel, q_ref: ArrayLike | None = None) -> tuple[np.ndarray, float]:
+    """The shoulder p_shoulder_W [m] and an upper bound of the racket centre's distance from it [m].
+
+    Shoulder = origin of DH frame 1 (= frame 0: d1 = a1 = 0), where the axes of joints 1 and 2 meet (it
+    does not move with q; q_ref is the posture it is read at). The shoulder-to-wrist-centre distance
+    depends on the elbow angle q4 only, and the racket centre is a fixed distance from the wrist centre
+    (origin of DH frame 5): maximise the first over q4 and add the second.
+    """
+    model = arm.model
+    d = arm.new_data()
+    wrist = model.getFrameId("wam_link5", pin.FrameType.BODY)
+    pin.framesForwardKinematics(model, d, np.zeros(7) if q_ref is None else np.asarray(q_ref, dtype=float))
+    p_shoulder = d.oMf[model.getFrameId("wam_link1", pin.FrameType.BODY)].translation.copy()
+    best = 0.0
+    for q4 in np.linspace(arm.q_min[3], arm.q_max[3], 401):
+        q = np.zeros(7)
+        q[3] = q4
+        pin.framesForwardKinematics(model, d, q)
+        best = max(best, float(np.linalg.norm(d.oMf[wrist].translation - p_shoulder)))
+    wrist_to_racket = float(np.linalg.norm(d.oMf[arm.racket_frame].translation - d.oMf[wrist].translation))
+    return p_shoulder, best + wrist_to_racket + 1e-3
+
+
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b for a symmetric positive definite A (Cholesky by LAPACK: a third of np.linalg.solve's cost)."""
+    _, x, info = _dposv(A, b)
+    return x if info == 0 else np.linalg.solve(A, b)
 
 
 def _task_err(r: IKResult) -> float:

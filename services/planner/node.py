@@ -4,6 +4,16 @@ observation out.
 Every BallObservation is answered by one PlannerStatus (obs_seq = its seq), published after the
 JointTrajectory it triggers, if any: that is what sim_bridge's lockstep barrier counts on.
 
+Time: the latest known time is the newest WamState's stamp (the driver's state stream, 500 Hz, on the
+sim clock in simulation and the wall clock in the lab): in realtime an observation that far behind it is
+skipped as stale, and the core refuses observations from the future and starts plans no earlier than it
+plus realtime_lead_ns. The planner subscribes to no clock.
+
+The state stream costs little: its callback (Zenoh's thread) only appends the payload. The main thread,
+when an observation needs a state, reads the stamps of the payloads that came in since (msgpack, no
+validation) and fully decodes only the state it uses; a payload that does not decode is dropped, counted
+(tt_wam_state_decode_errors) and logged (rate-limited), as the service runtime does for other keys.
+
 Determinism: the core reads the arm's state only to start its first plan. In lockstep the node feeds it,
 for an observation captured at t_f, exactly the driver's WamState of the last control tick at or before
 t_f, waiting for it if it has not arrived yet (different publishers, no order between them), so the same
@@ -26,18 +36,19 @@ import threading
 import time
 from collections import deque
 
+import msgpack
 import numpy as np
 
 from interfaces import keys
-from interfaces.messages import BallObservation, Clock, JointTrajectory, PlannerStatus, SimStatus, WamState
+from interfaces.codec import DecodeError, decode_as
+from interfaces.messages import CONTROL_PERIOD_NS, BallObservation, JointTrajectory, PlannerStatus, SimStatus, WamState
 from runtime.deployment import build
-from runtime.lockstep import state_at_or_before
-from runtime.service import Service, run_node
+from runtime.service import Service, counter_name, run_node
 from services.arm_model import load_arm_model
 from services.planner.config import PlannerConfig, PlannerNodeConfig, split_config
 from services.planner.core import PlannerCore
 
-#: Realtime: an observation this far behind the clock is skipped (a backlog after a stall is no use).
+#: Realtime: an observation this far behind the newest arm state is skipped (a backlog after a stall is no use).
 STALE_OBSERVATION_NS = 100_000_000
 #: With no observation for this long [s] (wall), a status without obs_seq says why.
 IDLE_STATUS_S = 0.5
@@ -46,6 +57,103 @@ IDLE_STATUS_S = 0.5
 UPSTREAM = ("vision", "sim_bridge")
 #: Lockstep: after this long [s] (wall) without the state of a frame's tick, check the driver's token.
 DRIVER_CHECK_S = 0.2
+
+
+_STATE_ERRORS = counter_name(keys.WAM_STATE, "decode_errors")
+
+
+class ArmStates:
+    """The driver's recent WamStates as payloads in stamp order, decoded only when used.
+
+    push() is all the subscriber's callback does. The reader (the main thread, holding `cond`) takes the
+    new payloads in with their stamps (take_in), and at_or_before() decodes and validates the one it
+    returns. Stamps that go back (a restarted sim_bridge: a new epoch) start the buffer afresh.
+    """
+
+    def __init__(self, service: Service, maxlen: int = 2000) -> None:  # 4 s of ticks
+        self.service = service
+        self.cond = threading.Condition()
+        self.notify = False  # lockstep: push() wakes a reader waiting for a tick's state
+        self._pending: deque[bytes] = deque()
+        self._stamps: deque[int] = deque(maxlen=maxlen)
+        self._items: deque[bytes | WamState] = deque(maxlen=maxlen)  # payload, or its decoded state once used
+
+    def push(self, _key: str, payload: bytes) -> None:
+        self._pending.append(payload)  # deque.append is atomic: no lock unless a reader may be waiting
+        if self.notify:
+            with self.cond:
+                self.cond.notify_all()
+
+    def take_in(self) -> None:
+        """Move the pushed payloads into the buffer with their stamps (call holding cond)."""
+        pending = self._pending
+        while pending:
+            payload = pending.popleft()
+            try:
+                stamp = msgpack.unpackb(payload).get("stamp_ns")
+            except Exception:  # noqa: BLE001 -- untrusted bytes: whatever msgpack raises means "not a state"
+                stamp = None
+            if isinstance(stamp, bool) or not isinstance(stamp, int) or stamp < 0:
+                self._drop("stamp_ns is not a non-negative integer (or the payload is not a msgpack map)")
+                continue
+            if self._stamps and stamp < self._stamps[-1]:
+                self._stamps.clear()  # sim time went back: a restarted sim_bridge (new epoch)
+                self._items.clear()
+            self._stamps.append(stamp)
+            self._items.append(payload)
+
+    @property
+    def newest_ns(self) -> int:
+        """Stamp of the newest state taken in, -1 before the first."""
+        return self._stamps[-1] if self._stamps else -1
+
+    @property
+    def oldest_ns(self) -> int | None:
+        return self._stamps[0] if self._stamps else None
+
+    def newest(self) -> WamState | None:
+        while self._stamps:
+            state = self._decoded(len(self._stamps) - 1)
+            if state is not None:
+                return state
+        return None
+
+    def at_or_before(self, t_f: int) -> WamState | None:
+        """runtime.lockstep.state_at_or_before on the buffer: the state of the last control tick at or before
+        t_f (the first of equal stamps), or None while no state at or after that tick has come in."""
+        tick_ns = t_f - t_f % CONTROL_PERIOD_NS
+        while self._stamps and self._stamps[-1] >= tick_ns:
+            i = None
+            for k in range(len(self._stamps) - 1, -1, -1):  # from the newest: the tick is near the end
+                if self._stamps[k] <= tick_ns:
+                    i = k
+                    if k == 0 or self._stamps[k - 1] != self._stamps[k]:
+                        break
+            if i is None:
+                return None
+            state = self._decoded(i)
+            if state is not None:
+                return state
+        return None
+
+    def _decoded(self, i: int) -> WamState | None:
+        """The state at index i, decoded and validated once; a bad one is dropped from the buffer (None)."""
+        item = self._items[i]
+        if isinstance(item, WamState):
+            return item
+        try:
+            state = decode_as(WamState, item)
+        except DecodeError as exc:
+            del self._items[i]
+            del self._stamps[i]
+            self._drop(exc.reason)
+            return None
+        self._items[i] = state
+        return state
+
+    def _drop(self, reason: str) -> None:
+        self.service.count(_STATE_ERRORS)
+        self.service.warning_limited(_STATE_ERRORS, "dropped a malformed message", key=keys.WAM_STATE, reason=reason)
 
 
 class PlannerNode:
@@ -59,30 +167,21 @@ class PlannerNode:
         self.core = PlannerCore(config, load_arm_model(node_config.model_path),
                                 np.random.default_rng(node_config.seed))
         self._observations: queue.Queue[BallObservation] = queue.Queue()
-        self._states: deque[WamState] = deque(maxlen=2000)  # 4 s of ticks
-        self._states_cond = threading.Condition()
+        self._states = ArmStates(service)
+        self._states.notify = lockstep
+        self._states_cond = self._states.cond
         self._pub_traj = service.publisher(keys.PLANNER_TRAJECTORY, block=True)
         self._pub_status = service.publisher(keys.PLANNER_STATUS, block=True)
-        self._clock_ns = -1
         self._last_stage = ""
         self._last_status: PlannerStatus | None = None
         self._last_obs_ns: int | None = None  # stamp of the newest observation taken in
         self._missing: tuple[str, ...] = ()  # UPSTREAM services without a token, as the last idle status said
         self._seen: set[str] = set()
         service.subscribe(keys.VISION_BALL, lambda _k, m: self._observations.put(m))
-        service.subscribe(keys.WAM_STATE, self._on_wam_state)
-        if not lockstep:  # the sim clock only judges stale observations in realtime (500 Hz: not for nothing)
-            service.subscribe(keys.CLOCK, self._on_clock)
+        service.subscribe_payloads(keys.WAM_STATE, self._states.push)
         self._driver_missing = False  # lockstep: sim_bridge steps on without the driver (its SimStatus)
         if lockstep:
             service.subscribe(keys.SIM_STATUS, self._on_sim_status)
-
-    def _on_wam_state(self, _key: str, msg: WamState) -> None:
-        with self._states_cond:
-            if self._states and msg.stamp_ns < self._states[-1].stamp_ns:
-                self._states.clear()  # sim time went back: a restarted sim_bridge (new epoch)
-            self._states.append(msg)
-            self._states_cond.notify_all()
 
     def _on_sim_status(self, _key: str, msg: SimStatus) -> None:
         self._seen.add("sim_bridge")
@@ -90,31 +189,32 @@ class PlannerNode:
             self._driver_missing = "wam_driver" in msg.missing
             self._states_cond.notify_all()
 
-    def _on_clock(self, _key: str, msg: Clock) -> None:
-        self._clock_ns = max(self._clock_ns, msg.stamp_ns)
-
-    def _arm_state(self, t_f: int) -> WamState | None:
+    def _arm_state(self, t_f: int) -> tuple[WamState | None, int]:
+        """The state to plan the frame at t_f from (see the module docstring), and the newest state's stamp."""
+        states = self._states
         start = time.monotonic()
         deadline = start + self.node_config.arm_state_timeout_s
         check_at = start + DRIVER_CHECK_S
         with self._states_cond:
             while True:
-                state = state_at_or_before(self._states, t_f)
+                states.take_in()
+                state = states.at_or_before(t_f)
                 if state is not None or not self.lockstep:
-                    return state if state is not None else (self._states[-1] if self._states else None)
-                if self._states and self._states[0].stamp_ns > t_f:
-                    return None  # the states heard begin after the frame (a restarted planner): none will come
+                    return (state if state is not None else states.newest()), states.newest_ns
+                oldest = states.oldest_ns
+                if oldest is not None and oldest > t_f:
+                    return None, states.newest_ns  # the states begin after the frame (a restarted planner)
                 if self._driver_missing:  # sim_bridge steps on without the driver: no state will come
                     self.service.count("frames_without_driver_state")
-                    return self._states[-1] if self._states else None
+                    return states.newest(), states.newest_ns
                 remaining = deadline - time.monotonic()
                 if remaining <= 0 or self.service.stopping.is_set():
                     self.service.warning("no driver state for the frame's tick", t_f=t_f)
-                    return None
+                    return None, states.newest_ns
                 if time.monotonic() > check_at:
                     if not self.service.is_alive("wam_driver"):
                         self.service.count("frames_without_driver_state")
-                        return self._states[-1] if self._states else None
+                        return states.newest(), states.newest_ns
                     check_at = time.monotonic() + DRIVER_CHECK_S
                 self._states_cond.wait(min(remaining, 0.1))
 
@@ -135,7 +235,6 @@ class PlannerNode:
         self.core = PlannerCore(old.config, old.arm, old.rng)
         self.core._seq = old._seq  # noqa: SLF001 (the node owns its core; PlannerCore numbers from 0)
         self._last_stage = ""
-        self._clock_ns = -1
         self.service.count("epochs")
         self.service.warning("sim time went back: a new epoch, the planner starts afresh", stamp_ns=stamp_ns,
                              previous_ns=self._last_obs_ns)
@@ -176,14 +275,14 @@ class PlannerNode:
                 self._new_epoch(obs.stamp_ns)
                 core = self.core
             self._last_obs_ns = obs.stamp_ns
-            if not self.lockstep and self._clock_ns - obs.stamp_ns > STALE_OBSERVATION_NS:
+            state, newest_ns = self._arm_state(obs.stamp_ns)
+            if not self.lockstep and newest_ns - obs.stamp_ns > STALE_OBSERVATION_NS:
                 s.count("stale_observations_skipped")
                 continue
-            state = self._arm_state(obs.stamp_ns)
             if state is not None:
                 core.on_arm_state(state.stamp_ns, state.q_desired, np.zeros(7))
-            if not self.lockstep and self._clock_ns >= 0:
-                core.on_clock(self._clock_ns)
+            if not self.lockstep and newest_ns >= 0:
+                core.on_clock(newest_ns)  # the latest known time: the newest arm state
             started = time.perf_counter()
             outputs = core.on_observation(obs.stamp_ns, obs.p_WB)
             s.count("planning_us", int(1e6 * (time.perf_counter() - started)))

@@ -42,6 +42,7 @@ from interfaces.trajectory import (
     sample_times_s,
 )
 from services.arm_model import ArmModel, FramePositions, feedforward_torque
+from services.planner.ik import racket_reach
 
 __all__ = [
     "JointState",
@@ -172,6 +173,14 @@ class TrajectoryPlanner:
         self.q_hi = arm.q_max - c.position_margin
         self.qd_lim = arm.qd_max * c.velocity_factor
         self.tau_lim = arm.tau_max * c.torque_factor
+        # The racket-table check can fail only where the racket centre can be over the table and lower than
+        # the clearance. When that whole region is farther from the shoulder than the racket's reach (this
+        # mount: 1.27 m against 1.16 m), no posture breaks it and the grid positions are not computed.
+        p_shoulder, reach = racket_reach(arm)
+        nearest = np.array([np.clip(p_shoulder[0], -c.table_half_x, c.table_half_x),
+                            np.clip(p_shoulder[1], -c.table_half_y, c.table_half_y),
+                            min(p_shoulder[2], c.table_z + c.table_clearance)])
+        self.table_in_reach = bool(np.linalg.norm(p_shoulder - nearest) <= reach)
 
     # -- building --------------------------------------------------------------------------------
     def move_duration(self, start: JointState, q_goal: ArrayLike) -> float:
@@ -247,12 +256,23 @@ class TrajectoryPlanner:
         q_ext, qd_ext = quintic_extrema(np.concatenate([seg.coeffs for seg in segments], axis=1), 0.0,
                                         np.repeat([seg.duration_s for seg in segments], 7))
         q_ext, qd_ext = (Extrema(*(x.reshape(S, 7) for x in e)) for e in (q_ext, qd_ext))
+        # the grids of all segments in one torque call and one racket-position call (rows are independent:
+        # the same numbers as per segment, without the per-call overhead)
+        c = self.checks
+        grids = [sample_times_s(0.0, seg.duration_s, c.torque_dt_s) for seg in segments]
+        states = [eval_quintic(seg.coeffs, ts[:, None]) for seg, ts in zip(segments, grids, strict=True)]
+        Q, QD, QDD = (np.concatenate([st[k] for st in states]) for k in range(3))
+        tau_all = feedforward_torque(self.arm, Q, QD, QDD, self._pool)
+        p_all = self._racket(Q) if c.check_table and self.table_in_reach else None
+        bounds = np.cumsum([0] + [ts.size for ts in grids])
         peak_v = 0.0
         peak_tau = 0.0
         first: LimitViolation | None = None
         for i, seg in enumerate(segments):
+            rows = slice(bounds[i], bounds[i + 1])
             v, pv, pt = self._check_segment(i, seg, Extrema(*(x[i] for x in q_ext)),
-                                            Extrema(*(x[i] for x in qd_ext)))
+                                            Extrema(*(x[i] for x in qd_ext)), grids[i], tau_all[rows],
+                                            None if p_all is None else p_all[rows])
             peak_v, peak_tau = max(peak_v, pv), max(peak_tau, pt)
             if v is not None and (first is None or v.t_ns < first.t_ns):
                 first = v
@@ -260,10 +280,11 @@ class TrajectoryPlanner:
             return Plan(segments, False, first, first.describe(segments[0].t0_ns), peak_v, peak_tau)
         return Plan(segments, True, None, None, peak_v, peak_tau)
 
-    def _check_segment(self, i: int, seg: TrajectorySegment, q_ext: Extrema,
-                       qd_ext: Extrema) -> tuple[LimitViolation | None, float, float]:
+    def _check_segment(self, i: int, seg: TrajectorySegment, q_ext: Extrema, qd_ext: Extrema, ts: np.ndarray,
+                       tau: np.ndarray, p_racket: np.ndarray | None) -> tuple[LimitViolation | None, float, float]:
         """One segment: positions and speeds from their exact extrema (per joint, (7,) each), torques and
-        racket clearance on a grid of torque_dt_s. Returns (earliest violation, peak speed ratio, peak
+        racket clearance on the grid ts (local times [s]) of torque_dt_s: tau (n, 7) [N m] and p_racket (n, 3)
+        [m] there, or None without the table check. Returns (earliest violation, peak speed ratio, peak
         torque ratio).
 
         A position or speed violation is reported at the first time the limit is broken (exact), with the
@@ -282,10 +303,7 @@ class TrajectoryPlanner:
             j, value, _, t = broken
             found.append(LimitViolation("velocity", j + 1, value, float(self.qd_lim[j]), t0 + round(t * 1e9), i))
         peak_v = float(np.max(np.maximum(-qd_ext.lo, qd_ext.hi) / self.arm.qd_max))
-        # torques (the driver's feed-forward) and racket clearance, on the grid
-        ts = sample_times_s(0.0, seg.duration_s, c.torque_dt_s)
-        Q, QD, QDD = eval_quintic(seg.coeffs, ts[:, None])  # (n, 7) each
-        tau = feedforward_torque(self.arm, Q, QD, QDD, self._pool)
+        # torques (the driver's feed-forward) and racket clearance on the grid ts, computed by check()
         peak_tau = float(np.max(np.abs(tau) / self.arm.tau_max))
         over = np.abs(tau) > self.tau_lim
         if over.any():
@@ -293,8 +311,7 @@ class TrajectoryPlanner:
             j = int(np.argmax(np.abs(tau[k]) / self.tau_lim))
             found.append(LimitViolation("torque", j + 1, float(tau[k, j]), float(self.tau_lim[j]),
                                         t0 + round(ts[k] * 1e9), i))
-        if c.check_table:
-            p_racket = self._racket(Q)
+        if p_racket is not None:
             over_table = (np.abs(p_racket[:, 0]) <= c.table_half_x) & (np.abs(p_racket[:, 1]) <= c.table_half_y)
             low = over_table & (p_racket[:, 2] - c.table_z < c.table_clearance)
             if low.any():

@@ -1,0 +1,159 @@
+"""The planner's fast paths compute what the plain ones do (issue 14: planning in 3 ms).
+
+Each fast path is held to the slow form it replaces: the inlined drag RK4 and the batched Jacobian
+propagation bit for bit, the coarse-step shooting and its warm start to the solver's tolerance with the
+same checks, and the goal's table flight reused from the shooting equal to a fresh flight with the table.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planner import ball_model as bm
+from services.planner import goal_solver as gs
+from services.planner.config import PlannerConfig
+
+P = bm.BallModelParams()
+CFG = PlannerConfig()
+
+
+def _slow_propagate_with_jacobian(p, v, duration, params=P, spin=None):
+    """The per-step form: step_jac at every step, Phi = M @ Phi."""
+    fl = bm._Flight(params, spin)
+    s = bm._state(p, v)
+    n, rem = bm._n_steps(duration, fl.h)
+    Phi = np.eye(6)
+    for h in [fl.h] * n + ([rem] if rem else []):
+        s, M, _ = fl.step_jac(s, h)
+        Phi = M @ Phi
+    return np.array(s[0:3]), np.array(s[3:6]), Phi
+
+
+def test_inlined_drag_rk4_is_the_generic_rk4_bit_for_bit():
+    fl = bm._Flight(P, None)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        s = tuple(float(x) for x in np.concatenate([rng.uniform(-2, 2, 3), rng.uniform(-12, 12, 3)]))
+        h = float(rng.uniform(1e-6, 0.03))
+        assert fl.rk4(s, h) == bm._Flight.rk4(fl, s, h) == fl.rk4_stages(s, h)[0]
+
+
+@pytest.mark.parametrize("spin", [None, [0.0, 40.0, -20.0]])
+def test_batched_jacobian_propagation_equals_the_per_step_product(spin):
+    params = bm.BallModelParams(magnus_coeff=0.001) if spin is not None else P
+    rng = np.random.default_rng(1)
+    bounced = 0
+    for _ in range(150):
+        # around the table's surface and edges, so that some flights bounce inside the interval
+        p0 = np.array([rng.uniform(-0.9, 0.9), rng.uniform(-1.5, 1.5), rng.uniform(-0.01, 0.3)])
+        v0 = np.array([rng.uniform(-2, 2), rng.uniform(-7, 7), rng.uniform(-5, 1)])
+        d = float(rng.uniform(0.0, 0.06))
+        p, v, Phi, bounces = bm.propagate_with_jacobian(p0, v0, d, params, spin)
+        ps, vs, Phis = _slow_propagate_with_jacobian(p0, v0, d, params, spin)
+        bounced += bool(bounces)
+        assert np.array_equal(p, ps) and np.array_equal(v, vs)
+        np.testing.assert_allclose(Phi, Phis, rtol=1e-12, atol=1e-14)
+    assert bounced >= 10  # the contact branch was exercised
+
+
+def _flags(goal: gs.Goal) -> tuple:
+    return goal.feasible, goal.infeasible, goal.clears_net, goal.lands_on_table, goal.clears_table_end
+
+
+def _cases(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        p_e = np.array([rng.uniform(-0.5, 0.6), rng.uniform(-2.0, -1.7), rng.uniform(0.0, 0.5)])
+        I_W = np.array([rng.uniform(-1, 1), rng.uniform(-6, -3), rng.uniform(-1, 3)])
+        if i % 5:
+            target = CFG.goal.sample(rng)
+        else:  # wilder targets: off the table, into the net, short
+            target = gs.GoalTarget(rng.uniform(-0.9, 0.9), rng.uniform(0.05, 1.6), rng.uniform(0.1, 0.6))
+        yield p_e, I_W, target
+
+
+def _in_distribution(t: gs.GoalTarget) -> bool:
+    g = CFG.goal
+    return all(lo <= x <= hi for x, (lo, hi) in ((t.x_b, g.x_b_range), (t.y_b, g.y_b_range), (t.z_n, g.z_n_range)))
+
+
+def test_coarse_shooting_and_warm_start_give_the_exact_solvers_goals():
+    """The same goals as shooting at the model's step from J = I, to tol. One exception, only for targets
+    outside the goal distribution: where the cold start's first flight gives up (no convergence), a warm
+    start may converge to a goal that meets tol at the model's step."""
+    exact = gs.GoalSolverConfig(coarse_dt=0.0)
+    memory = gs.ShootingMemory()
+    rescued = 0
+    for p_e, I_W, target in _cases(120, 2):
+        ref = gs.solve_goal(p_e, I_W, target, P, exact)
+        for warm, goal in enumerate((gs.solve_goal(p_e, I_W, target, P),
+                                     gs.solve_goal(p_e, I_W, target, P, memory=memory))):
+            if warm and ref.infeasible is gs.Infeasible.NO_CONVERGENCE and goal.feasible:
+                assert goal.converged and not _in_distribution(target)
+                rescued += 1
+                continue
+            assert _flags(goal) == _flags(ref)
+            if ref.feasible:
+                assert goal.converged and np.max(np.abs(goal.residual[~np.isnan(goal.residual)]),
+                                                 initial=0.0) <= exact.tol
+                np.testing.assert_allclose(goal.O_W, ref.O_W, atol=1e-5)  # [m/s]: 1e-6 m of miss
+                assert np.array_equal(np.isnan(goal.residual), np.isnan(ref.residual))
+    assert rescued <= 3
+
+
+def test_the_goals_flight_with_the_table_is_a_fresh_one():
+    """solve_goal reuses the shooting's last flight for its net and bounce checks when it may: the same
+    numbers as find_net_crossing and find_bounce flying O_W with the table."""
+    for p_e, I_W, target in _cases(120, 3):
+        goal = gs.solve_goal(p_e, I_W, target, P)
+        if not goal.feasible:
+            continue
+        net = bm.find_net_crossing(p_e, goal.O_W, 0.0, P, gs.GoalSolverConfig().t_max)
+        bounce = bm.find_bounce(p_e, goal.O_W, 0.0, P, gs.GoalSolverConfig().t_max)
+        assert goal.clears_net == bool(net is not None and net.clears_net and net.n_bounces == 0)
+        assert goal.lands_on_table == bool(bounce is not None and bounce.on_opponent_court)
+        assert (goal.t_net == net.t) if net is not None else math.isnan(goal.t_net)
+        assert (goal.t_bounce == bounce.t) if bounce is not None else math.isnan(goal.t_bounce)
+        if net is not None and bounce is not None:
+            expected = [net.p_WB[2] - target.z_n, bounce.p_WB[0] - target.x_b, bounce.p_WB[1] - target.y_b]
+            assert np.array_equal(goal.residual, np.array(expected))
+
+
+def test_a_warm_start_takes_fewer_iterations():
+    cold, warm, memory = [], [], gs.ShootingMemory()
+    for p_e, _, target in _cases(40, 4):
+        a = gs.shoot_outgoing_velocity(p_e, target, P)
+        b = gs._shoot(p_e, target, P, gs.GoalSolverConfig(), None, memory)[0]
+        if a.converged:
+            cold.append(a.iterations)
+            warm.append(b.iterations)
+    assert np.mean(warm) < np.mean(cold)
+
+
+def test_goal_solver_config_is_checked():
+    with pytest.raises(ValueError, match="coarse_dt"):
+        gs.GoalSolverConfig(coarse_dt=-1.0)
+
+
+def test_the_out_of_reach_table_is_not_sampled_and_the_plans_are_the_same():
+    """The real table is beyond the racket's reach from this mount, so the racket-table check cannot fail
+    and its grid positions are skipped; computing them anyway gives the same plans."""
+    from services.arm_model import load_arm_model
+    from services.planner.trajectory_planner import JointState, TrajectoryPlanner
+
+    arm = load_arm_model()
+    fast = TrajectoryPlanner(arm)
+    slow = TrajectoryPlanner(arm)
+    slow.table_in_reach = True
+    assert not fast.table_in_reach
+    assert TrajectoryPlanner(arm, fast.checks.__class__(table_half_y=2.5)).table_in_reach  # a table under the arm
+    rng = np.random.default_rng(5)
+    start = JointState.at_rest(CFG.q_preparation)
+    for _ in range(20):
+        q_hit = np.asarray(CFG.q_preparation) + rng.uniform(-0.5, 0.5, 7)
+        qd_hit = rng.uniform(-3, 3, 7)
+        a = fast.hitting(0, start, q_hit, qd_hit, 380_000_000, q_hit + 0.1 * qd_hit, 0.3)
+        b = slow.hitting(0, start, q_hit, qd_hit, 380_000_000, q_hit + 0.1 * qd_hit, 0.3)
+        assert (a.ok, a.reason, a.peak_torque_ratio, a.peak_velocity_ratio) == \
+               (b.ok, b.reason, b.peak_torque_ratio, b.peak_velocity_ratio)
