@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import sys
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal, Self, TypeVar
 
@@ -24,6 +25,14 @@ NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 """Camera and service names: they become Zenoh key chunks, so no '/', '*', '$' or '?'."""
 
 Kind = Literal["int", "float", "bool", "str", "name", "bytes", "array", "map", "list"]
+
+#: Map keys already found to be names (counter names, camera names: a few dozen in practice), so that a
+#: map's keys are not matched against NAME_RE on every decode; bounded against a flood of new ones.
+_GOOD_NAMES: set[str] = set()
+_GOOD_NAMES_KEPT = 4096
+#: The element types that an array field accepts from the wire without a per-element check (bool is not one).
+_PLAIN_NUMBERS = frozenset((float, int))
+_FLOATS = frozenset((float,))
 
 _WIRE_NAMES = {dict: "map", list: "list", tuple: "list", str: "str", bytes: "bytes", int: "int",
                float: "float", bool: "bool", type(None): "nil"}
@@ -155,11 +164,22 @@ class FieldSpec:
             raise FieldError(path, f"expected a map, got {_tn(value)}")
         self._check_len(len(value), path)
         out: dict[str, Any] = {}
+        ints = self.item == "int"
+        check = _int if ints else _float
+        big = INT64_MAX if ints else sys.float_info.max  # finite: inf and NaN never pass the bounds below
+        lo = (0 if ints else -big) if self.lo is None else self.lo
+        hi = big if self.hi is None else self.hi
+        plain = int if ints else float
         for key, item in value.items():
-            if not isinstance(key, str) or not NAME_RE.fullmatch(key):
-                raise FieldError(path, f"key {_short(key)} is not a name (1-64 of A-Z a-z 0-9 _ -)")
-            check = _int if self.item == "int" else _float
-            out[key] = check(item, f"{path}[{key!r}]", self.lo, self.hi)
+            if key not in _GOOD_NAMES:
+                if not isinstance(key, str) or not NAME_RE.fullmatch(key):
+                    raise FieldError(path, f"key {_short(key)} is not a name (1-64 of A-Z a-z 0-9 _ -)")
+                if len(_GOOD_NAMES) < _GOOD_NAMES_KEPT:
+                    _GOOD_NAMES.add(key)
+            if type(item) is plain and lo <= item <= hi:  # the common case; a float here is finite by the bounds
+                out[key] = item
+            else:  # everything else, and every error, as before (the path is built only here)
+                out[key] = check(item, f"{path}[{key!r}]", self.lo, self.hi)
         return out
 
     def _check_len(self, n: int, path: str) -> None:
@@ -230,10 +250,19 @@ def _check_nested(value: Any, shape: tuple[int, ...], path: str, top: bool = Tru
         raise FieldError(path, f"expected a list of {shape[0]}{of_shape}, got {_tn(value)}")
     if len(value) != shape[0]:
         raise FieldError(path, f"expected {shape[0]} entries{of_shape}, got {len(value)}")
-    if len(shape) == 1 and all(type(x) is float or type(x) is int for x in value):
+    if len(shape) == 1 and _PLAIN_NUMBERS.issuperset(map(type, value)):
         return  # the common case, what msgpack gives: no per-element calls
     for i, item in enumerate(value):
         _check_nested(item, shape[1:], f"{path}[{i}]", top=False)
+
+
+def _sum_is_finite(values: list[Any]) -> bool:
+    """A cheap test that a flat list of floats holds no NaN or inf: a NaN or inf makes the sum NaN or inf.
+    False also when finite values overflow the sum (1e308 + 1e308); the caller then checks exactly."""
+    try:
+        return math.isfinite(sum(values))
+    except (OverflowError, TypeError):  # ints too large for a float: numpy's conversion decides
+        return False
 
 
 def _array(value: Any, shape: tuple[int, ...], path: str) -> np.ndarray:
@@ -243,13 +272,19 @@ def _array(value: Any, shape: tuple[int, ...], path: str) -> np.ndarray:
         if value.shape != shape:
             raise FieldError(path, f"expected shape {shape}, got {value.shape}")
         arr = value.astype(np.float64)  # a copy: the message must not change when the caller's array does
+        finite = _sum_is_finite(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist())  # ~5x cheaper than
+        # np.isfinite for a few numbers
     else:
-        _check_nested(value, shape, path)
+        if len(shape) == 1 and type(value) is list and len(value) == shape[0] and _FLOATS.issuperset(map(type, value)):
+            finite = _sum_is_finite(value)  # the wire's common case: what _check_nested accepts, at C speed
+        else:
+            _check_nested(value, shape, path)
+            finite = False
         try:
             arr = np.array(value, dtype=np.float64)
         except (OverflowError, ValueError, TypeError):
             raise FieldError(path, "numbers out of float64 range") from None
-    if not np.isfinite(arr).all():
+    if not finite and not np.isfinite(arr).all():
         index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise FieldError(path + "".join(f"[{i}]" for i in index), f"not finite ({arr[index]})")
     arr.setflags(write=False)
@@ -268,10 +303,12 @@ class Struct:
     """A frozen group of spec'd fields, validated on construction. Messages and nested items are Structs."""
 
     FIELDS: ClassVar[tuple[FieldSpec, ...]] = ()
+    _NAMES: ClassVar[frozenset[str]] = frozenset()  #: the names of FIELDS (schema sets both)
 
     def __post_init__(self) -> None:
+        values = self.__dict__  # frozen: the fields are written in place (what object.__setattr__ does)
         for f in self.FIELDS:
-            object.__setattr__(self, f.name, f.coerce(getattr(self, f.name)))
+            values[f.name] = f.coerce(values[f.name])
         self._check()
 
     def _check(self) -> None:
@@ -283,19 +320,28 @@ class Struct:
         return all(_equal(getattr(self, f.name), getattr(other, f.name)) for f in self.FIELDS)
 
     def to_wire(self) -> dict[str, Any]:
-        return {f.name: f.to_wire(getattr(self, f.name)) for f in self.FIELDS}
+        values = self.__dict__
+        return {f.name: f.to_wire(values[f.name]) for f in self.FIELDS}
 
     @classmethod
     def from_wire(cls, raw: dict[Any, Any]) -> Self:
-        """Build from a decoded msgpack map; exactly the declared fields must be present."""
-        names = {f.name for f in cls.FIELDS}
+        """Build from a decoded msgpack map; exactly the declared fields must be present.
+
+        Each field is checked as on construction (`coerce`, in field order, then `_check`), without the
+        dataclass __init__ and its keyword dict: the same message, the same errors, less work per decode."""
+        if raw.keys() != cls._NAMES:
+            for f in cls.FIELDS:
+                if f.name not in raw:
+                    raise FieldError(f.name, "missing")
+            for key in raw:
+                if key not in cls._NAMES:
+                    raise FieldError(key if isinstance(key, str) else _short(key), "unknown field")
+        obj = cls.__new__(cls)
+        values = obj.__dict__
         for f in cls.FIELDS:
-            if f.name not in raw:
-                raise FieldError(f.name, "missing")
-        for key in raw:
-            if key not in names:
-                raise FieldError(key if isinstance(key, str) else _short(key), "unknown field")
-        return cls(**{f.name: f.from_wire(raw[f.name]) for f in cls.FIELDS})
+            values[f.name] = f.coerce(f.from_wire(raw[f.name]))
+        obj._check()
+        return obj
 
 
 def _equal(a: Any, b: Any) -> bool:
@@ -326,6 +372,7 @@ def schema(cls: S) -> S:
             raise TypeError(f"{cls.__name__}.{f.name}: declare the field with spec(...)")
         specs.append(dataclasses.replace(f.metadata["spec"], name=f.name))
     cls.FIELDS = tuple(specs)
+    cls._NAMES = frozenset(f.name for f in specs)
     if issubclass(cls, Message):
         if specs[0].name != "stamp_ns":
             raise TypeError(f"{cls.__name__}: the first field must be stamp_ns")
@@ -337,7 +384,16 @@ def schema(cls: S) -> S:
 
 def encode(msg: Message) -> bytes:
     """The msgpack payload of `msg` (already valid: it was checked when it was built)."""
-    payload = msgpack.packb({"v": msg.VERSION, "type": msg.TYPE, **msg.to_wire()}, use_bin_type=True)
+    wire: dict[str, Any] = {"v": msg.VERSION, "type": msg.TYPE}
+    values = msg.__dict__
+    for f in msg.FIELDS:  # what FieldSpec.to_wire does, inline: maps go out as they are (msgpack copies)
+        value = values[f.name]
+        if type(value) is np.ndarray:
+            value = value.tolist()
+        elif f.kind == "list" and value is not None:
+            value = [item.to_wire() for item in value]
+        wire[f.name] = value
+    payload = msgpack.packb(wire, use_bin_type=True)
     if len(payload) > msg.MAX_BYTES:
         raise ValueError(f"{msg.TYPE}: {len(payload)} bytes encoded, more than MAX_BYTES = {msg.MAX_BYTES}")
     return payload
@@ -370,7 +426,6 @@ def _decode_as(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         raise DecodeError(f"{name}: payload: not valid msgpack ({type(e).__name__}: {str(e)[:60]})") from None
     if not isinstance(raw, dict):
         raise DecodeError(f"{name}: payload: expected a msgpack map, got {_tn(raw)}")
-    raw = dict(raw)
     type_name = raw.pop("type", _MISSING)
     if type_name is _MISSING:
         raise DecodeError(f"{name}.type: missing")

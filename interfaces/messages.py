@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from interfaces.codec import FieldError, Message, Struct, schema, spec
+from interfaces.codec import INT64_MAX, FieldError, Message, Struct, schema, spec
 
 N_JOINTS = 7
 """Joints of the WAM, joint 1 (base) to joint 7 (wrist); every joint vector has this length."""
@@ -329,8 +329,19 @@ class WamStatus(Message):
                                            "(refused_*), dropped trajectories, brakes and peer losses, "
                                            "epochs, faults by kind, clamps, and <key>_decode_errors of the "
                                            "driver's subscriptions", item="int", max_len=64)
+    trajectory_seq: int | None = spec("int", "realtime, on the status published when the driver takes a trajectory "
+                                             "in (decoded and queued for its checks): that trajectory's seq; nil on "
+                                             "every other status", optional=True, default=None)
+    trajectory_latency_ns: int | None = spec(
+        "int", "with trajectory_seq: the sim time when the driver took it in (the newest arm state's stamp plus the "
+               "wall time since that state arrived) minus its stamp_ns, the capture time of the frame it was "
+               "planned from: frame -> trajectory at the driver. nil otherwise, and in lockstep, where sim time "
+               "does not follow the wall clock", unit="ns", optional=True, lo=-INT64_MAX, default=None)
 
     MAX_BYTES = 8192
+
+    def _check(self) -> None:
+        _both_or_neither(self, "trajectory_seq", "trajectory_latency_ns")
 
 
 @schema

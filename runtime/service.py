@@ -9,6 +9,7 @@ A node builds one `Service`, declares its subscribers and publishers, then runs 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import os
 import signal
@@ -56,6 +57,22 @@ LOG_BURST = 5
 LOG_PER_S = 2.0
 
 
+#: Zenoh network threads that have run a direct handler (`Service.subscribe(direct=True)`) and keep their
+#: Python thread state: see `_keep_thread_state`.
+_KEPT_THREAD_STATES: set[int] = set()
+
+
+def _keep_thread_state() -> None:
+    """On a thread that Python did not start (a Zenoh network thread), zenoh's binding creates a Python thread
+    state for each callback and destroys it afterwards; in CPython 3.11 that maps and unmaps the state's frame
+    stack every time (a bus pair at 500 Hz: 8.6 % of a core against 5.9 % when kept). One PyGILState_Ensure
+    more, never released, keeps the state for the thread's life. Called with the GIL held (in a callback)."""
+    ident = threading.get_ident()
+    if ident not in _KEPT_THREAD_STATES:
+        _KEPT_THREAD_STATES.add(ident)
+        ctypes.pythonapi.PyGILState_Ensure()
+
+
 def counter_name(key: str, what: str) -> str:
     """Counter names are key chunks joined by '_' (they travel as msgpack map keys that must be names)."""
     return key.replace("/", "_").replace("*", "any") + "_" + what
@@ -66,6 +83,11 @@ class Publisher:
 
     The put and its count happen under the publisher's lock, which a counters reply holds too (see
     `Service._on_counters_query`): a count is then never one behind a message already on its way.
+
+    A message that no subscriber matches is counted but neither encoded nor put (Zenoh would drop it at
+    once anyway): a matching listener keeps `wanted()` current at no cost per put, and a put that the
+    listener says nobody wants asks Zenoh's matching status itself first (~0.5 us, against ~2-10 us of
+    encoding), so a subscriber that has just appeared gets what it would have got before.
     """
 
     def __init__(self, service: Service, key: str, *, block: bool) -> None:
@@ -74,9 +96,31 @@ class Publisher:
         self._service = service
         self._count = counter_name(key, "out")
         self.lock = threading.Lock()
+        self._matching = True  # until the listener says otherwise (a session without one: always put)
+        self._listener: Any = None
+        declare = getattr(self._pub, "declare_matching_listener", None)
+        if declare is not None:  # on the bus thread: a bool to set needs no Python thread of its own
+            self._listener = declare(zenoh.handlers.Callback(self._on_matching, indirect=False))
+            self._matching = self._matched()
         service._publishers.append(self)
 
+    def _on_matching(self, status: Any) -> None:
+        self._matching = bool(status.matching)
+
+    def _matched(self) -> bool:
+        status = getattr(self._pub, "matching_status", None)
+        return True if status is None else bool(status.matching)
+
+    def wanted(self) -> bool:
+        """Whether a subscriber matches (as the matching listener last said): a caller whose message is costly
+        to build may skip building it when not; `put` skips its encoding by itself."""
+        return self._matching
+
     def put(self, msg: Message) -> None:
+        if not self._matching and not self._matched():
+            with self.lock:
+                self._service.count(self._count)  # published, to nobody: counted as before
+            return
         payload = encode(msg)
         with self.lock:
             self._pub.put(payload)
@@ -84,7 +128,9 @@ class Publisher:
 
     def has_subscribers(self) -> bool:
         """Whether a subscriber is reachable: a lockstep publisher must not talk before anyone listens."""
-        return bool(self._pub.matching_status.matching)
+        matched = self._matched()
+        self._matching = matched or self._matching
+        return matched
 
 
 class LivelinessWatch:
@@ -185,16 +231,24 @@ class Service:
         """`block=True` for lockstep traffic, which must never be dropped under load."""
         return Publisher(self, key, block=block)
 
-    def subscribe(self, key: str, handler: Callable[[str, Message], None]) -> None:
+    def subscribe(self, key: str, handler: Callable[[str, Message], None], *, direct: bool = False) -> None:
         """Call `handler(key, message)` for every valid message on `key` (wildcards allowed).
 
         A payload that does not decode is dropped, counted and logged with its key and the reason; an
         exception in the handler is counted and logged. Neither ends the process.
+
+        direct: run the handler on the Zenoh network thread that received the sample instead of handing it
+        to zenoh-python's callback thread (zenoh.handlers.Callback(indirect=False)): one thread wake-up less
+        per message, for a realtime handler that is short and never waits long (it holds up that link's
+        other messages meanwhile). The network threads have the process's realtime priority (run_node).
         """
         count_in, count_bad = counter_name(key, "in"), counter_name(key, "decode_errors")
+        exact = "*" not in key  # then every sample's key is `key`: no KeyExpr to turn into a str per sample
 
         def on_sample(sample: zenoh.Sample) -> None:
-            sample_key = str(sample.key_expr)
+            if direct:
+                _keep_thread_state()
+            sample_key = key if exact else str(sample.key_expr)
             try:
                 msg = decode(sample_key, sample.payload.to_bytes())
             except DecodeError as exc:
@@ -208,7 +262,8 @@ class Service:
                 self.count("handler_errors")
                 self.log.exception("handler failed", extra={"fields": {"key": sample_key, "error": repr(exc)}})
 
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        callback = zenoh.handlers.Callback(on_sample, indirect=False) if direct else on_sample
+        self._declared.append(self.session.declare_subscriber(key, callback))
 
     def subscribe_payloads(self, key: str, handler: Callable[[str, bytes], None]) -> None:
         """Like `subscribe`, but the handler gets the raw payload and decodes it itself: for large

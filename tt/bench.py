@@ -137,6 +137,10 @@ def ball_printer(total: int) -> Callable[[int, str], None]:
     return on_ball
 
 
+#: The name of this process's own CPU in `cpu_s`: its bus listener (and the progress loop) is part of what
+#: a realtime run costs the machine, so the budget counts it with the stack's processes.
+LISTENER = "tt bench (listener)"
+
 #: The timing probes listen for at least this much sim time, and at most this much [ns].
 PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 10_000_000_000, 60_000_000_000
 
@@ -156,6 +160,8 @@ class Collector:
         self._ball_in_play = 0
         self.probing = True  #: the timing probes are declared (the observations outlive them)
         self.drops = Drops(make_logger("tt bench"))  #: messages it could not use, per key
+        #: realtime: trajectory seq -> frame -> trajectory latency at the driver [ms] (WamStatus.trajectory_latency_ns)
+        self.trajectory_latency_ms: dict[int, float] = {}
 
     def attach(self, session: Any) -> tuple[list[Any], list[Any]]:
         """Subscribe; returns (what the records need for the whole run, the timing probes).
@@ -168,7 +174,8 @@ class Collector:
             return [session.declare_subscriber(key, self._wrap(fn)) for key, fn in pairs]
 
         records = declare(((keys.SIM_OUTCOME, self._on_outcome), (keys.SIM_BALL_TRUTH, self._on_truth),
-                           (keys.PLANNER_STATUS, self._on_status), (keys.VISION_BALL, self._on_observation)))
+                           (keys.PLANNER_STATUS, self._on_status), (keys.VISION_BALL, self._on_observation),
+                           (keys.WAM_STATUS, self._on_wam_status)))
         probes = declare(((keys.WAM_STATE, self._on_wam_state), (keys.SIM_WAM_STATE, self._on_tick),
                           (keys.SIM_WAM_TORQUE, self._on_torque)))
         return records, probes
@@ -234,6 +241,16 @@ class Collector:
 
     def _on_wam_state(self, m, _now):
         self.stroke.append((m.stamp_ns, list(m.q)))
+
+    def _on_wam_status(self, m, _now):
+        if m.trajectory_seq is not None:  # the status the driver publishes as it takes a trajectory in
+            self.trajectory_latency_ms[m.trajectory_seq] = m.trajectory_latency_ns / 1e6
+
+    def trajectory_latency(self) -> dict[str, float | int | None]:
+        """Frame capture -> trajectory taken in at the driver [ms], from the driver's stamps: median, p99, n."""
+        d = list(self.trajectory_latency_ms.values())
+        return {"median": float(np.median(d)) if d else None, "p99": float(np.percentile(d, 99)) if d else None,
+                "n": len(d)}
 
     def _on_observation(self, m, now):
         if self.probing:
@@ -358,6 +375,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                            if count_bad_serves or collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
                     sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
+                    listener_cpu0_s = time.process_time()  # this process: the bench's listener
                 if sim0 is not None and (not progress or time.monotonic() - wall0 >= progress[-1][0] + 0.5):
                     progress.append((time.monotonic() - wall0, (collector.sim_ns - sim0) / 1e9))
                 if probes and collector.probes_done():
@@ -375,6 +393,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
             time.sleep(0.05)
         wall = time.monotonic() - wall0
         cpu_s = {name: used - cpu0_s.get(name, 0.0) for name, used in stack.cpu_seconds().items()}
+        cpu_s[LISTENER] = time.process_time() - listener_cpu0_s
         counters = {}
         for name in (svc.name for svc in graph.services_in("sim")):
             try:
@@ -398,10 +417,13 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                           "realtime": {"ticks": ticks,
                                        "driver_deadline_misses": sim_counters.get("realtime_deadline_misses", 0),
                                        "late_ticks": sim_counters.get("realtime_ticks_late", 0),
+                                       "frame_sets_rendered": sim_counters.get("tt_sim_camera_cam_left_frame_out", 0),
+                                       "frame_sets_dropped": sim_counters.get("realtime_frames_dropped", 0),
                                        "slips": sim_counters.get("realtime_slips", 0),
                                        "slipped_s": sim_counters.get("realtime_slipped_us", 0) / 1e6,
                                        "driver_stale_state_recoveries":
-                                           counters["wam_driver"].get("stale_state_recoveries", 0)}
+                                           counters["wam_driver"].get("stale_state_recoveries", 0),
+                                       "frame_to_trajectory_ms": collector.trajectory_latency()}
                           if args.mode == "realtime" else None,
                           # where a lockstep run's wall time goes: sim_bridge blocked on each barrier
                           "lockstep": {"wall_s": wall,

@@ -283,6 +283,20 @@ def _report_md(s: dict[str, Any], plots: dict[str, str]) -> str:
         per = ", ".join(f"{name} {used:.0f} s ({100 * used / wall:.0f} %)" for name, used in s["cpu_s"].items())
         lines.append(f"- CPU over the run (share of one core): {per}; all together "
                      f"{100 * sum(s['cpu_s'].values()) / (wall * cores):.0f} % of the machine's {cores} cores")
+    rt = s.get("realtime")
+    if rt and rt.get("ticks"):  # the issue-14 figures of a realtime run, in one line
+        rendered, dropped = rt.get("frame_sets_rendered", 0), rt.get("frame_sets_dropped", 0)
+        lines.append(f"- realtime: {rt['driver_deadline_misses']} driver deadline misses of {rt['ticks']} ticks "
+                     f"({100 * rt['driver_deadline_misses'] / rt['ticks']:.2f} %), {rt['slips']} slips, "
+                     f"{dropped} of {rendered + dropped} frame sets dropped")
+    if rt and rt.get("frame_to_trajectory_ms"):  # from the driver's stamps (WamStatus.trajectory_latency_ns)
+        ft = rt["frame_to_trajectory_ms"]
+        lines.append("- frame -> trajectory at the driver: " + (
+            f"median {ft['median']:.1f} ms, p99 {ft['p99']:.1f} ms (n = {ft['n']} trajectories)" if ft["n"]
+            else "no trajectory taken in"))
+    elif s.get("lockstep"):
+        lines.append("- frame -> trajectory at the driver: not measured in lockstep (sim time does not follow the "
+                     "wall clock there; the configured latencies stand for it)")
     le = s["landing_error_to_target_m"]
     if le["median"] is not None:
         lines.append(f"- landing point to target: median {100 * le['median']:.1f} cm, p95 {100 * le['p95']:.1f} cm "

@@ -55,19 +55,22 @@ backend's deactivation then hands the arm to the WAM's safety module.
 
 from __future__ import annotations
 
+import bisect
+import math
 import operator
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import ArrayLike
 
 from interfaces.messages import N_JOINTS, JointTrajectory, WamState, WamStatus
-from interfaces.trajectory import JointSample, eval_quintic, evaluate, quintic_coeffs, time_span_ns
-from services.arm_model import ArmModel, feedforward_torque, load_arm_model
+from interfaces.trajectory import JointSample, evaluate, quintic_coeffs, time_span_ns
+from services.arm_model import ArmModel, load_arm_model
 from services.wam_driver.config import DriverConfig
-from services.wam_driver.safety import TorqueWork, TrajectoryChecker, clamp_torque, malformed_reason, state_fault
+from services.wam_driver.safety import StateLimits, TorqueWork, TrajectoryChecker, clamp_torque, malformed_reason
 
 REASON_MAX_BYTES = 256  #: WamStatus.reason limit
 COUNTER_NAMES = (
@@ -125,6 +128,30 @@ class Command:
         return WamStatus(stamp_ns=self.stamp_ns, state=self.state, reason=self.reason, counters=counters)
 
 
+class _Quintic:
+    """`eval_quintic` of one quintic (6, 7) for the tick, with q, qd and qdd stacked in one (3, 7) Horner:
+    x <- x t + c five times, so 11 numpy calls instead of ~30. The same IEEE operations in the same order
+    (the derivatives' factors 5 a5, 20 a5, ... made once, as eval_quintic makes them), so the same numbers,
+    bit for bit but for the sign of a zero (tests/unit/test_driver_core.py)."""
+
+    __slots__ = ("_first", "_steps")
+
+    def __init__(self, coeffs: np.ndarray) -> None:
+        a0, a1, a2, a3, a4, a5 = coeffs
+        z = np.zeros_like(a0)
+        steps = [np.array(rows) for rows in ((a5, z, z), (a4, 5 * a5, z), (a3, 4 * a4, 20 * a5),
+                                              (a2, 3 * a3, 12 * a4), (a1, 2 * a2, 6 * a3), (a0, a1, 2 * a2))]
+        self._first, self._steps = steps[0], steps[1:]
+
+    def at(self, t: float) -> JointSample:
+        """(q, qd, qdd) at local time t [s]: rows of a fresh array."""
+        x = self._first.copy()
+        for c in self._steps:
+            x *= t
+            x += c
+        return x[0], x[1], x[2]
+
+
 @dataclass
 class _Entry:
     """One trajectory of the plan, in force from from_ns until the next entry's from_ns."""
@@ -135,6 +162,20 @@ class _Entry:
     seq: int
     recheck: bool  #: its splice was checked against a predicted hold: check again when it starts
     started: bool = False
+    _t0s: list[int] = field(init=False)
+    _quintics: list[_Quintic] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._t0s = [seg.t0_ns for seg in self.traj.segments]
+        self._quintics = [_Quintic(seg.coeffs) for seg in self.traj.segments]
+
+    def sample(self, t_ns: int) -> JointSample | None:
+        """`interfaces.trajectory.evaluate(traj, t_ns)`, the same rule for which segment holds t_ns, by _Quintic."""
+        segments = self.traj.segments
+        i = bisect.bisect_right(self._t0s, t_ns) - 1
+        if i < 0 or (i == len(segments) - 1 and t_ns > segments[i].end_ns):
+            return None
+        return self._quintics[i].at((t_ns - self._t0s[i]) / 1e9)
 
 
 @dataclass
@@ -158,16 +199,24 @@ class _Hold:
     q_target: np.ndarray
     reason: str
     _rest: JointSample = field(init=False)
+    _quintic: _Quintic = field(init=False)
 
     def __post_init__(self) -> None:
         zero = np.zeros(N_JOINTS)
         self._rest = (self.q_target, zero, zero)
+        self._quintic = _Quintic(self.coeffs)
 
     def at(self, t_ns: int) -> JointSample:
         dt_ns = t_ns - self.t0_ns
         if dt_ns >= self.duration_ns:
             return self._rest
-        return eval_quintic(self.coeffs, max(dt_ns, 0) / 1e9)
+        return self._quintic.at(max(dt_ns, 0) / 1e9)
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """Whether a few float64 values hold no NaN or inf: their sum is finite then (~5x cheaper than
+    np.isfinite(x).all() for 7 values); a finite sum that overflowed is checked exactly."""
+    return math.isfinite(sum(x.tolist())) or bool(np.isfinite(x).all())
 
 
 def _truncate(text: str, limit: int = REASON_MAX_BYTES) -> str:
@@ -188,6 +237,9 @@ class DriverCore:
         self._kp = np.array(config.kp)
         self._kd = np.array(config.kd)
         self._tau_max = arm.tau_max.copy()
+        self._tau_min = -self._tau_max
+        self._state_limits = StateLimits(arm, config)
+        self._damping = arm.model.damping.copy()  # [N m s/rad], as feedforward_torque adds it
         self.checker = TrajectoryChecker(arm, config)
         self._hold_lo = self.checker.q_lo
         self._hold_hi = self.checker.q_hi
@@ -222,7 +274,7 @@ class DriverCore:
         q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
         if (isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer)
                 or q.shape != (N_JOINTS,) or qd.shape != (N_JOINTS,)
-                or not (np.isfinite(q).all() and np.isfinite(qd).all())
+                or not (_all_finite(q) and _all_finite(qd))
                 or (epoch is not None and (isinstance(epoch, bool) or not isinstance(epoch, int | np.integer)))):
             c["states_refused"] += 1
             return False
@@ -470,7 +522,7 @@ class DriverCore:
             self._set_fault("fault_state_timeout", f"arm state is {age_ns / 1e6:.1f} ms old (limit "
                                                    f"{self.config.state_timeout_ns / 1e6:g} ms)")
             return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
-        reason = state_fault(self._q, self._qd, self.arm, self.config)
+        reason = self._state_limits.fault(self._q, self._qd)
         if reason is not None:
             self._set_fault("fault_state_limits", reason)
             return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
@@ -482,12 +534,14 @@ class DriverCore:
         sample, entry = self._desired(now_ns)
         q_d, qd_d, qdd_d = sample
         q, qd = self._q, self._qd
-        tau_ff = feedforward_torque(self.arm, q_d[None], qd_d[None], qdd_d[None], self._pool)[0]
+        # feedforward_torque of one row, as it computes it (RNEA with armature, then + damping qd_d), without
+        # its batch bookkeeping (tests/unit/test_driver_core.py checks that the two agree bit for bit)
+        tau_ff = pin.rnea(self.arm.model, self._pool.getData(0), q_d, qd_d, qdd_d) + self._damping * qd_d
         tau_req = tau_ff + self._kp * (q_d - q) + self._kd * (qd_d - qd)
-        if not np.isfinite(tau_req).all():  # cannot happen with checked inputs; never send it if it does
+        if not _all_finite(tau_req):  # cannot happen with checked inputs; never send it if it does
             self._set_fault("fault_control", "control law produced a non-finite torque")
             return self._no_torque(now_ns, "fault", f"fault: {self._fault}")
-        tau, saturated = clamp_torque(tau_req, self._tau_max)
+        tau, saturated = clamp_torque(tau_req, self._tau_max, self._tau_min)
         c["commands"] += 1
         if saturated.any():
             c["saturated_ticks"] += 1
@@ -544,7 +598,7 @@ class DriverCore:
                 else:
                     entry.started = True
             if entries:
-                sample = evaluate(entry.traj, now_ns)
+                sample = entry.sample(now_ns)
                 if sample is not None:
                     self._hold = None
                     return sample, entry

@@ -2,7 +2,10 @@
 
 Loop: wait for the arm's next state (the backend is clocked by the arm), take in the trajectories that
 arrived, tick the core, write its torque (or engage the brakes), publish WamState every tick and WamStatus
-at 10 Hz and on every change.
+at 10 Hz and on every change. In realtime, a backend that can push its states (`Backend.push_states`: the
+sim backend) has each one answered on the bus thread that received it, the same pass (`_step`) without a
+hand-off to the loop thread (a wake-up and a GIL exchange per tick); the loop thread then only watches for
+a silent arm (`state_timeout_ns`) and ticks the core's watchdog then, as the waiting loop does.
 
 - Trajectories: the bus thread keeps only the newest `queue_length` payloads (undecoded: a flood costs no
   decoding); the loop decodes them into the core's queue, of the same length, and each tick the core
@@ -26,6 +29,11 @@ at 10 Hz and on every change.
   work took longer than a control period.
 - A backend that refuses to open (the lab without an arm) is reported as a WamStatus fault naming what is
   missing before the process exits with a one-line error.
+- Frame -> trajectory (realtime): as a trajectory is taken in (decoded into the core's queue) the node takes
+  sim time now as the newest arm state's stamp plus the wall time since that state arrived, and publishes
+  one WamStatus naming the trajectory (`trajectory_seq`) with `trajectory_latency_ns` = now - its stamp_ns
+  (the capture time of the frame it was planned from); `tt bench --mode realtime` reports median and p99.
+  Not in lockstep, where sim time does not follow the wall clock.
 """
 
 from __future__ import annotations
@@ -98,6 +106,16 @@ class DriverNode:
         #: lockstep: trajectory seqs refused (this epoch, this planner), the newest REFUSED_SEQS_KEPT; a dict
         #: for its order
         self._refused_seqs: dict[int, None] = {}
+        # the loop's state between passes (_step): the newest arm state's stamp [ns] and monotonic arrival [ns]
+        self._last_stamp: int | None = None
+        self._last_wall = time.monotonic_ns()
+        self._ticks, self._last_state = 0, ""
+        self._first_tick, self._last_epoch = True, None
+        #: realtime with pushed states: one pass at a time (the bus thread's, or the watchdog's)
+        self._step_lock = threading.Lock()
+        self._pushed_error: Exception | None = None  #: what ended a pushed pass; the loop thread raises it
+        #: realtime: (seq, frame -> trajectory latency [ns]) of the trajectories taken in since the last status
+        self._taken_in: list[tuple[int, int]] = []
         service.subscribe_payloads(keys.PLANNER_TRAJECTORY, self._on_trajectory_payload)
 
     # ---- trajectories --------------------------------------------------------------------------------
@@ -131,11 +149,16 @@ class DriverNode:
                                              key=keys.PLANNER_TRAJECTORY, reason=exc.reason)
                 continue
             assert isinstance(msg, JointTrajectory)
+            if not self.lockstep and self._last_stamp is not None:  # sim time now, from the newest state's stamp
+                now_ns = self._last_stamp + time.monotonic_ns() - self._last_wall
+                self._taken_in.append((msg.seq, now_ns - msg.stamp_ns))
             for seq in self.core.submit(msg):
                 self.service.warning_limited("trajectory_dropped", "trajectory dropped: newer ones superseded it",
                                              seq=seq)
 
     def _take_in(self, now_ns: int, up_to_seq: int | None) -> list[Verdict]:
+        if not self._inbox and not self._inbox_dropped and not self.core.queued:
+            return []  # the common tick: nothing arrived, nothing queued (no lock taken for it)
         self._hand_over(None if up_to_seq is not None else DECODES_PER_TICK)
         verdicts = self.core.take_in(now_ns, up_to_seq, limited=up_to_seq is None)
         for v in verdicts:
@@ -177,9 +200,12 @@ class DriverNode:
             del self._refused_seqs[next(iter(self._refused_seqs))]
 
     # ---- peers ---------------------------------------------------------------------------------------
-    def _update_peers(self, first_tick: bool) -> None:
+    def _update_peers(self, first_tick: bool, force: bool = False) -> None:
         peers = self._peers
         assert peers is not None
+        if not (first_tick or force or peers.changed.is_set()):
+            return  # no token came or went since the last look: the core has the missing ones already
+        peers.changed.clear()  # before reading them: a change after this sets it again
         missing = peers.missing()
         if missing and first_tick and self.lockstep:  # do not brake for who has not joined yet: wait for them
             deadline = time.monotonic() + PEER_WAIT_S
@@ -210,7 +236,7 @@ class DriverNode:
         peers.changed.clear()
         if peers.missing() == self._missing:
             return
-        self._update_peers(False)
+        self._update_peers(False, force=True)
         status = self.core.status(0 if last_stamp_ns is None else last_stamp_ns)
         self._pub_status.put(dataclasses.replace(status, counters={**status.counters, **self._extra_counters()}))
         self.service.info("state", state=status.state, reason=status.reason)
@@ -256,79 +282,126 @@ class DriverNode:
         core.set_missing_peers(self._missing)  # the brakes are on until they are there
         service.ready(backend=backend.name, mode="lockstep" if self.lockstep else "realtime",
                       required_peers=",".join(self.config.required_peers) or "none")
-        timeout_s = PEER_POLL_S if self.lockstep else self.config.state_timeout_ns / 1e9
-        last_stamp, last_wall, ticks, last_state = None, time.monotonic_ns(), 0, ""
-        first_tick, last_epoch = True, None
         try:
-            while not service.stopping.is_set():
-                fresh = backend.wait_for_state(timeout_s)
-                work_started = time.perf_counter_ns()
-                barrier: int | None = None
-                if fresh:
-                    if core.fault_kind == "fault_state_timeout":
-                        # the arm's state stream stalled and came back: re-arm and hold where the arm is
-                        core.reset()
-                        service.count("stale_state_recoveries")
-                        service.warning("arm state is back after a stall: holding")
-                    reading = backend.read()
-                    epoch = backend.epoch()
-                    taken = core.on_state(reading.stamp_ns, reading.q, reading.qd, epoch)
-                    if taken and epoch != last_epoch:
-                        if last_epoch is not None:
-                            service.warning("a new epoch of the world: brakes, then holding", epoch=epoch)
-                            self._refused_seqs.clear()
-                        last_epoch = epoch
-                    if not taken and core.fault_kind is None:
-                        service.warning_limited("state_dropped", "arm state dropped (malformed, or older than the "
-                                                "last one)", stamp_ns=reading.stamp_ns)
-                        if self.lockstep:
-                            backend.brake()  # lockstep waits for an answer to every tick
-                        continue
-                    last_stamp, last_wall = reading.stamp_ns, time.monotonic_ns()
-                    now_ns = reading.stamp_ns
-                    self._update_peers(first_tick)
-                    first_tick = False
-                    barrier = backend.command_barrier()
-                    if barrier is not None:
-                        if barrier >= 0:
-                            self._wait_for_accepted(barrier, now_ns)
-                        else:
-                            self._take_in(now_ns, barrier)
-                elif self.lockstep:
-                    self._peers_between_ticks(last_stamp)
-                    continue  # nothing to answer
-                elif last_stamp is None:
-                    continue  # nothing to answer
-                else:  # realtime and the arm went silent: let the state watchdog judge at the wall-clock time
-                    now_ns = last_stamp + time.monotonic_ns() - last_wall
-                    self._update_peers(False)
-                if barrier is None:
-                    self._take_in(now_ns, None)
-                command = core.tick(now_ns)
-                sent = None
-                if fresh:
-                    if command.tau is not None:
-                        sent = backend.write(command.tau)
-                    else:
-                        backend.brake()  # nothing to command (idle, braked, fault): the arm holds on its brakes
-                    if barrier is None:  # realtime: the tick's work, state read to answer sent
-                        self._time_tick(time.perf_counter_ns() - work_started)
-                state_msg = command.wam_state(sent)
-                if state_msg is not None:
-                    self._pub_state.put(state_msg)
-                ticks += 1
-                if command.state != last_state or ticks % STATUS_PERIOD_TICKS == 0:
-                    if command.state != last_state:
-                        service.info("state", state=command.state, reason=command.reason)
-                    self._pub_status.put(command.wam_status(self._extra_counters()))
-                    last_state = command.state
+            if not self.lockstep and backend.push_states(self._on_pushed_state):
+                self._watch_pushed()
+            else:
+                timeout_s = PEER_POLL_S if self.lockstep else self.config.state_timeout_ns / 1e9
+                while not service.stopping.is_set():
+                    self._step(backend.wait_for_state(timeout_s))
         except BackendError as exc:
             backend.close()  # idle the arm first, then tell
             self._publish_backend_fault("faulted", exc)
             raise
         finally:
+            backend.push_states(None)
             self._peers.close()
             backend.close()
+
+    def _on_pushed_state(self) -> None:
+        """Realtime, on the bus thread that received the arm's state: answer it there (no hand-off to another
+        thread, which cost a wake-up and a GIL exchange per tick). That thread has the process's realtime
+        priority: run_node sets it before the session, whose threads inherit it."""
+        with self._step_lock:
+            if self._pushed_error is not None or self.service.stopping.is_set():
+                return
+            try:
+                if self.backend.wait_for_state(0.0):  # not already answered (the first one, by _watch_pushed)
+                    self._step(True)
+            except Exception as exc:  # noqa: BLE001 -- raised again in the loop thread, which ends the run as before
+                self._pushed_error = exc
+
+    def _watch_pushed(self) -> None:
+        """Realtime with pushed states: the loop thread only watches. When no state has come for
+        `state_timeout_ns` of wall time it ticks the core at the extrapolated time (its state watchdog trips),
+        as the waiting loop does after its wait_for_state timed out, and then every state_timeout_ns."""
+        timeout_ns = self.config.state_timeout_ns
+        with self._step_lock:
+            if self.backend.wait_for_state(0.0):  # a state that came before the callback was in place
+                self._step(True)
+        wait_ns, silent_since = timeout_ns, time.monotonic_ns()
+        while not self.service.stopping.wait(wait_ns / 1e9):
+            with self._step_lock:
+                if self._pushed_error is not None:
+                    raise self._pushed_error
+                now = time.monotonic_ns()
+                quiet_ns = now - max(self._last_wall, silent_since)
+                if quiet_ns < timeout_ns:
+                    wait_ns = timeout_ns - quiet_ns
+                    continue
+                if self._last_stamp is not None:
+                    self._step(False)
+                silent_since, wait_ns = time.monotonic_ns(), timeout_ns
+
+    def _step(self, fresh: bool) -> None:
+        """One pass of the loop: answer the arm's new state (fresh), or, without one, look at the peers
+        (lockstep) or let the state watchdog judge at the wall-clock time (realtime)."""
+        backend, core, service = self.backend, self.core, self.service
+        work_started = time.perf_counter_ns()
+        barrier: int | None = None
+        if fresh:
+            if core.fault_kind == "fault_state_timeout":
+                # the arm's state stream stalled and came back: re-arm and hold where the arm is
+                core.reset()
+                service.count("stale_state_recoveries")
+                service.warning("arm state is back after a stall: holding")
+            reading = backend.read()
+            epoch = backend.epoch()
+            taken = core.on_state(reading.stamp_ns, reading.q, reading.qd, epoch)
+            if taken and epoch != self._last_epoch:
+                if self._last_epoch is not None:
+                    service.warning("a new epoch of the world: brakes, then holding", epoch=epoch)
+                    self._refused_seqs.clear()
+                self._last_epoch = epoch
+            if not taken and core.fault_kind is None:
+                service.warning_limited("state_dropped", "arm state dropped (malformed, or older than the "
+                                        "last one)", stamp_ns=reading.stamp_ns)
+                if self.lockstep:
+                    backend.brake()  # lockstep waits for an answer to every tick
+                return
+            self._last_stamp, self._last_wall = reading.stamp_ns, time.monotonic_ns()
+            now_ns = reading.stamp_ns
+            self._update_peers(self._first_tick)
+            self._first_tick = False
+            barrier = backend.command_barrier()
+            if barrier is not None:
+                if barrier >= 0:
+                    self._wait_for_accepted(barrier, now_ns)
+                else:
+                    self._take_in(now_ns, barrier)
+        elif self.lockstep:
+            self._peers_between_ticks(self._last_stamp)
+            return  # nothing to answer
+        elif self._last_stamp is None:
+            return  # nothing to answer
+        else:  # realtime and the arm went silent: let the state watchdog judge at the wall-clock time
+            now_ns = self._last_stamp + time.monotonic_ns() - self._last_wall
+            self._update_peers(False, force=True)
+        if barrier is None:
+            self._take_in(now_ns, None)
+        command = core.tick(now_ns)
+        sent = None
+        if fresh:
+            if command.tau is not None:
+                sent = backend.write(command.tau)
+            else:
+                backend.brake()  # nothing to command (idle, braked, fault): the arm holds on its brakes
+            if barrier is None:  # realtime: the tick's work, state read to answer sent
+                self._time_tick(time.perf_counter_ns() - work_started)
+        state_msg = command.wam_state(sent)
+        if state_msg is not None:
+            self._pub_state.put(state_msg)
+        self._ticks += 1
+        if command.state != self._last_state or self._ticks % STATUS_PERIOD_TICKS == 0:
+            if command.state != self._last_state:
+                service.info("state", state=command.state, reason=command.reason)
+            self._pub_status.put(command.wam_status(self._extra_counters()))
+            self._last_state = command.state
+        if self._taken_in:  # one status per trajectory taken in, naming it and its frame -> trajectory latency
+            status = command.wam_status(self._extra_counters())
+            for seq, latency_ns in self._taken_in:
+                self._pub_status.put(dataclasses.replace(status, trajectory_seq=seq, trajectory_latency_ns=latency_ns))
+            self._taken_in.clear()
 
 
 def main(argv: list[str] | None = None) -> int:

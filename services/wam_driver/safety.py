@@ -217,10 +217,36 @@ class TorqueWork:
                 f"torque limit {c.tau_limit[j]:.2f} N m{share}")
 
 
-def clamp_torque(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(tau clipped to +-tau_max [N m], which joints were clipped)."""
+def clamp_torque(tau: np.ndarray, tau_max: np.ndarray,
+                 tau_min: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(tau clipped to +-tau_max [N m], which joints were clipped); tau_min: -tau_max, if the caller keeps it.
+
+    minimum(maximum(...)) is what np.clip computes, bit for bit, at a third of its overhead for 7 values."""
     saturated = np.abs(tau) > tau_max
-    return np.clip(tau, -tau_max, tau_max), saturated
+    return np.minimum(np.maximum(tau, -tau_max if tau_min is None else tau_min), tau_max), saturated
+
+
+class StateLimits:
+    """`state_fault` for the driver's tick: the bounds computed once, and a measured state inside them judged
+    with plain float comparisons (a few numpy calls on 7 values cost more than the comparisons); a state
+    outside them, or anything unusual, gets `state_fault` itself, so the verdict and its reason are the same."""
+
+    def __init__(self, arm: ArmModel, config: DriverConfig) -> None:
+        self._arm, self._config = arm, config
+        beyond = config.fault_q_beyond_limit_rad
+        self._q_lo = (arm.q_min - beyond).tolist()  # the same float64 sums state_fault compares with
+        self._q_hi = (arm.q_max + beyond).tolist()
+        qd_max = (config.fault_qd_factor * arm.qd_max).tolist()
+        self._qd_lo = [-x for x in qd_max]
+        self._qd_hi = qd_max
+
+    def fault(self, q: np.ndarray, qd: np.ndarray) -> str | None:
+        """Why the measured state (q [rad], qd [rad/s], 7 finite values each) is a fault, or None."""
+        ql, qdl = q.tolist(), qd.tolist()
+        if (all(map(operator.le, self._q_lo, ql)) and all(map(operator.le, ql, self._q_hi))
+                and all(map(operator.le, self._qd_lo, qdl)) and all(map(operator.le, qdl, self._qd_hi))):
+            return None
+        return state_fault(q, qd, self._arm, self._config)
 
 
 def state_fault(q: np.ndarray, qd: np.ndarray, arm: ArmModel, config: DriverConfig) -> str | None:

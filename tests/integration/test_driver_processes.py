@@ -83,6 +83,13 @@ def test_driver_holds_then_follows_a_stroke_and_holds_when_the_planner_dies(tmp_
             err = np.array([m.tracking_error for _, m in rec.states])
         assert "active" in [m.state for m in states]
         assert states[-1].state == "holding"
+        # one status named the stroke as it was taken in, with its frame -> trajectory latency from stamps:
+        # publish_once stamps it 0.3 s of sim time after the newest state it saw, and publishes it 0.2 s of
+        # wall time later, so the driver's "now" (its newest state plus the wall time since) is 0.1-0.3 s
+        # before that stamp (sim time runs at most as fast as the wall)
+        taken = [m for m in states if m.trajectory_seq is not None]
+        assert [m.trajectory_seq for m in taken] == [0]
+        assert -300_000_000 <= taken[0].trajectory_latency_ns <= -50_000_000
         assert np.all(q >= arm.q_min) and np.all(q <= arm.q_max)
         assert np.abs(err).max() < 0.05
     finally:

@@ -21,6 +21,8 @@ core, so they are the same in simulation and in the lab. A backend only checks t
 from __future__ import annotations
 
 import abc
+import math
+from collections.abc import Callable
 from typing import ClassVar, NamedTuple, Self
 
 import numpy as np
@@ -118,6 +120,12 @@ class Backend(abc.ABC):
         self._require("wait_for_state", "open", "active")
         return True
 
+    def push_states(self, callback: Callable[[], None] | None) -> bool:
+        """Call `callback()` on the thread that receives each new state, right after it is stored, so that a
+        driver can answer it there instead of waking another thread (`wait_for_state`) for it; None stops it.
+        False if this backend cannot (the default: the driver then waits with `wait_for_state`)."""
+        return False
+
     def command_barrier(self) -> int | None:
         """The seq of the trajectory the driver must hold before it answers the state just read, and the
         newest it may take in for it (-1: none yet); None: no barrier, answer at once with whatever has come.
@@ -134,7 +142,7 @@ class Backend(abc.ABC):
         """Send joint torques tau [N m] for the next control period; returns the torques actually sent."""
         self._require("write", "active")
         tau = np.asarray(tau, dtype=float)
-        if tau.shape != (N_JOINTS,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (N_JOINTS,) or not (math.isfinite(sum(tau.tolist())) or np.all(np.isfinite(tau))):
             raise ValueError(f"{self.name}: write() needs {N_JOINTS} finite torques [N m], got {tau!r}")
         return np.array(self._write(tau.copy()), dtype=float)
 

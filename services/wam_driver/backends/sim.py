@@ -20,6 +20,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -59,6 +60,15 @@ class SimBackend(Backend):
         self._newest_tick: int | None = None  # lockstep: seq of the newest LockstepTick
         self._queued: ArmState | None = None  # lockstep: the newest state queued
         self._publisher: Any = None
+        self._pushed: Callable[[], None] | None = None  # realtime: push_states' callback
+
+    def push_states(self, callback: Callable[[], None] | None) -> bool:
+        """Realtime only: each new state goes to `callback` on the bus thread that received it (lockstep
+        answers every tick in order, with its barrier, from the driver's loop)."""
+        if self._lockstep:
+            return False
+        self._pushed = callback
+        return True
 
     def command_barrier(self) -> int | None:
         """Lockstep: the trajectory the driver must hold to answer the tick last read, -1 while the planner
@@ -115,12 +125,16 @@ class SimBackend(Backend):
                 for seq in sorted(self._barriers)[:-100]:
                     del self._barriers[seq]
             self._cond.notify_all()
+        pushed = self._pushed
+        if pushed is not None:
+            pushed()
 
     def _open(self) -> None:
         self._publisher = self._service.publisher(keys.SIM_WAM_TORQUE, block=self._lockstep)
         if self._lockstep:  # before the state: sim_bridge starts once both are matched
             self._service.subscribe(keys.SIM_LOCKSTEP_TICK, self._on_tick)
-        self._service.subscribe(keys.SIM_WAM_STATE, self._on_state)
+        # realtime: the state is answered where it arrives (push_states), on the network thread itself
+        self._service.subscribe(keys.SIM_WAM_STATE, self._on_state, direct=not self._lockstep)
         if self._lockstep:
             return  # the first tick comes only once the driver is on the bus (sim_bridge waits for it)
         deadline = time.monotonic() + self._first_state_timeout_s
@@ -134,6 +148,9 @@ class SimBackend(Backend):
 
     def wait_for_state(self, timeout_s: float) -> bool:
         self._require("wait_for_state", "open", "active")
+        latest = self._latest
+        if not self._lockstep and latest is not None and latest.seq != self._read_seq:
+            return True  # realtime, a newer tick is here (what _tick_ready says, without the lock)
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while not self._tick_ready():

@@ -1,0 +1,98 @@
+"""runtime.service's bus costs: a publisher that nobody listens to neither encodes nor puts (and still counts),
+and starts putting the moment a subscriber appears; a direct subscriber (on the network thread) gets every
+message, decoded and counted as the default one does. Real Zenoh sessions on a loopback port, no router."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from interfaces import codec, keys
+from interfaces.messages import JointTorque
+from runtime import service as service_module
+from runtime.bus_config import BusConfig
+from runtime.service import Service, counter_name
+from tests.integration.bus_harness import free_port
+
+
+def _session(listen: str | None = None, connect: str | None = None) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    return zenoh.open(conf)
+
+
+@pytest.fixture
+def pair():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    a, b = _session(listen=endpoint), _session(connect=endpoint)
+    yield a, b
+    b.close()
+    a.close()
+
+
+def _wait(predicate, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def test_nobody_listening_no_encoding_then_a_subscriber_gets_every_put(pair, monkeypatch):
+    a, b = pair
+    encoded: list[Any] = []
+    real_encode = codec.encode
+    monkeypatch.setattr(service_module, "encode", lambda m: encoded.append(m) or real_encode(m))
+    sender = Service("sim_bridge", BusConfig(), session=a)
+    pub = sender.publisher(keys.SIM_WAM_TORQUE)
+    msg = JointTorque(stamp_ns=1, seq=1, tau=np.zeros(7), brake=True)
+    assert not pub.wanted()
+    for _ in range(10):
+        pub.put(msg)
+    assert encoded == []  # nobody matched: nothing encoded, nothing sent
+    assert sender.counters()[counter_name(keys.SIM_WAM_TORQUE, "out")] == 10  # but published, as before
+
+    got: list[int] = []
+    receiver = Service("wam_driver", BusConfig(), session=b)
+    receiver.subscribe(keys.SIM_WAM_TORQUE, lambda _k, m: got.append(m.seq))
+    # the put asks Zenoh's matching status itself when the listener has not said so yet: nothing is lost
+    # once Zenoh knows of the subscriber, whatever the listener's thread does
+    assert _wait(lambda: bool(a.declare_publisher(keys.SIM_WAM_TORQUE).matching_status.matching))
+    for seq in range(2, 12):
+        pub.put(JointTorque(stamp_ns=seq, seq=seq, tau=np.zeros(7), brake=True))
+    assert _wait(lambda: len(got) == 10)
+    assert got == list(range(2, 12)) and len(encoded) == 10
+    assert _wait(pub.wanted)  # the listener's view, for callers that would rather not build a message
+
+
+def test_a_direct_subscriber_runs_on_the_network_thread_and_counts_as_the_default_one(pair):
+    a, b = pair
+    receiver = Service("wam_driver", BusConfig(), session=b)
+    threads: set[int] = set()
+    got: list[int] = []
+
+    def on_msg(_key: str, m: JointTorque) -> None:
+        threads.add(threading.get_ident())
+        got.append(m.seq)
+
+    receiver.subscribe(keys.SIM_WAM_TORQUE, on_msg, direct=True)
+    pub = a.declare_publisher(keys.SIM_WAM_TORQUE)
+    assert _wait(lambda: bool(pub.matching_status.matching))
+    for seq in range(200):
+        pub.put(codec.encode(JointTorque(stamp_ns=seq, seq=seq, tau=np.zeros(7), brake=False)))
+    pub.put(b"\xc1 not msgpack")
+    assert _wait(lambda: len(got) == 200 and receiver.counters().get(
+        counter_name(keys.SIM_WAM_TORQUE, "decode_errors")) == 1)
+    assert got == list(range(200))
+    assert receiver.counters()[counter_name(keys.SIM_WAM_TORQUE, "in")] == 200
+    assert threading.get_ident() not in threads and threads <= service_module._KEPT_THREAD_STATES
