@@ -56,7 +56,7 @@ def realtime_figures(results: dict[str, Any]) -> dict[str, Any]:
     rt = s.get("realtime") or {}
     wall, cores = s["wall_time_s"], s.get("cores") or 1
     cpu = s.get("cpu_s") or {}
-    lat = (s.get("hop_latency_ms") or {}).get("frame -> trajectory at the driver") or {}
+    lat = rt.get("frame_to_trajectory_ms") or {}
     ticks = rt.get("ticks") or 0
     return {"returned": s["returned"], "balls": s["balls"], "return_rate": s["return_rate"],
             "frame_sets_dropped": rt.get("frame_sets_dropped"), "frame_sets_rendered": rt.get("frame_sets_rendered"),
@@ -117,8 +117,8 @@ def main() -> None:
               f"{(f['frame_sets_rendered'] or 0) + (f['frame_sets_dropped'] or 0)}; deadline misses "
               f"{f['driver_deadline_misses']} of {f['ticks']} ticks ({f['deadline_miss_pct']:.3f} %); slips "
               f"{f['slips']}; CPU {f['machine_cpu_pct']:.0f} % of the machine {f['cpu_pct_of_a_core']}; "
-              f"frame -> trajectory at the driver median {lat.get('median', math.nan):.1f} ms, "
-              f"p99 {lat.get('p99', math.nan):.1f} ms (n {lat.get('n', 0)})", flush=True)
+              f"frame -> trajectory at the driver median {lat.get('median') or math.nan:.1f} ms, "
+              f"p99 {lat.get('p99') or math.nan:.1f} ms (n {lat.get('n', 0)})", flush=True)
         if "comparison" in entry:
             c = entry["comparison"]
             print(f"    lockstep {entry['lockstep']['returned']}/{entry['lockstep']['balls']}; same serves: "
