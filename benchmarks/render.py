@@ -1,7 +1,12 @@
-"""Render benchmark: milliseconds per frame for every vision camera at a resolution, in the real scene
-with a ball in flight. Reports medians (shared machines are noisy). Usage:
+"""Render benchmark: milliseconds per frame set of the vision cameras as sim_bridge renders them (its
+CameraRenderer: the cameras' own model copy, offscreen buffer of the camera size), in the real scene with a
+ball in flight. Reports medians of wall time and of the rendering thread's CPU time (shared machines are
+noisy; CPU time leaves out Mesa's helper threads, whose CPU the process pays as well). Usage:
 
-    MUJOCO_GL=egl python benchmarks/render.py [--width 640 --height 480 --frames 120]
+    python benchmarks/render.py [--width 320 --height 240 --frames 120 --tessellation 16 8 --render-threads 0]
+
+`--render-threads` is Mesa llvmpipe's LP_NUM_THREADS (sim_bridge.render_threads; 0: the calling thread
+rasterises). `--tessellation` is sim_bridge.camera_tessellation (default: the scene's).
 """
 
 from __future__ import annotations
@@ -9,42 +14,51 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import time
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from sim_bridge.world import CameraConfig, SimWorld, WorldConfig  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--frames", type=int, default=120, help="frame sets to time")
+    parser.add_argument("--tessellation", type=int, nargs=2, metavar=("SLICES", "STACKS"))
+    parser.add_argument("--render-threads", type=int, default=0, help="Mesa's LP_NUM_THREADS")
     args = parser.parse_args()
-    world = SimWorld(WorldConfig(cameras=CameraConfig(width=args.width, height=args.height)), seed=0)
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before the first GL context, as sim_bridge's entry point does
+    os.environ["LP_NUM_THREADS"] = str(args.render_threads)
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from sim_bridge.world import CameraConfig, CameraRenderer, FrameSnapshot, SimWorld, WorldConfig
+
+    cams = CameraConfig(width=args.width, height=args.height,
+                        tessellation=tuple(args.tessellation) if args.tessellation else None)
+    world = SimWorld(WorldConfig(cameras=cams, render=False), seed=0)
     world.serve()
-    names = world.config.cameras.names
-    per_camera = {n: [] for n in names}
-    per_set = []
+    renderer = CameraRenderer(world.model, cams)
+
+    def snapshot() -> FrameSnapshot:
+        qpos = world.data.qpos.copy()
+        return FrameSnapshot(0, world.time_ns, qpos, qpos[:3])
+
     for _ in range(10):  # warm up the GL context
-        world.render(names[0])
+        renderer.render(snapshot())
+    wall, cpu = [], []
     for _ in range(args.frames):
         for _ in range(8):  # 16 ms of simulated time between frame sets
             world.step(world.data.qfrc_bias[:7].copy())
-        t_set = time.perf_counter()
-        for name in names:
-            t0 = time.perf_counter()
-            world.render(name)
-            per_camera[name].append(time.perf_counter() - t0)
-        per_set.append(time.perf_counter() - t_set)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        renderer.render(snapshot())
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    renderer.close()
     world.close()
-    print(f"resolution {args.width}x{args.height}, {args.frames} frame sets, MUJOCO_GL={os.environ['MUJOCO_GL']}")
-    for name in names:
-        print(f"  {name:10s} median {1e3 * statistics.median(per_camera[name]):6.2f} ms per frame")
-    median_set = statistics.median(per_set)
-    print(f"  all {len(names)} cameras: median {1e3 * median_set:.2f} ms per frame set; "
-          f"60 Hz needs {1e3 * median_set * 60:.0f} ms of every second")
+    tess = f"{args.tessellation[0]} x {args.tessellation[1]}" if args.tessellation else "the scene's"
+    print(f"{len(cams.names)} cameras at {args.width}x{args.height}, tessellation {tess}, LP_NUM_THREADS="
+          f"{args.render_threads}, MUJOCO_GL={os.environ['MUJOCO_GL']}, {args.frames} frame sets")
+    median_wall, median_cpu = statistics.median(wall), statistics.median(cpu)
+    print(f"  per frame set: median {1e3 * median_wall:.2f} ms wall, {1e3 * median_cpu:.2f} ms CPU of the "
+          f"rendering thread; 60 Hz needs {1e3 * median_wall * 60:.0f} ms of every second")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ the vision node would (tracking windows included). Reports, at the chosen resolu
 A PNG (error histogram, error vs distance, time per frame set) goes to --png. Usage:
 
     MUJOCO_GL=egl python benchmarks/vision_accuracy.py [--balls 50 --width 320 --height 240 --seed 1]
+        [--tessellation 16 8]
 """
 
 from __future__ import annotations
@@ -40,7 +41,15 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.vision.core import BALL_RADIUS_M, VisionConfig, VisionCore, configure_opencv  # noqa: E402
-from sim_bridge.world import DEFAULT_SCENE, P_BALL_PARKED_W, CameraConfig, SimWorld, WorldConfig  # noqa: E402
+from sim_bridge.world import (  # noqa: E402
+    DEFAULT_SCENE,
+    P_BALL_PARKED_W,
+    CameraConfig,
+    CameraRenderer,
+    FrameSnapshot,
+    SimWorld,
+    WorldConfig,
+)
 
 VISIBLE_FRACTION = 0.75
 FALSE_3D_M = 0.05
@@ -153,7 +162,8 @@ def hold(world: SimWorld, q: np.ndarray) -> np.ndarray:
 
 def run(args: argparse.Namespace) -> Stats:
     scene = scene_with_fovy(args.fovy) if args.fovy else DEFAULT_SCENE
-    cams = CameraConfig(width=args.width, height=args.height)
+    cams = CameraConfig(width=args.width, height=args.height,
+                        tessellation=tuple(args.tessellation) if args.tessellation else None)
     world = SimWorld(WorldConfig(scene_path=scene, control_period_ns=PHYSICS_STEP_NS, cameras=cams), args.seed)
     core = VisionCore({n: world.calibration(n) for n in cams.names}, VisionConfig(track=not args.no_track))
     vis = Visibility(world)
@@ -181,12 +191,14 @@ def run(args: argparse.Namespace) -> Stats:
     rng = np.random.default_rng(args.seed)
     lo, hi = world.model.jnt_range[:7, 0], world.model.jnt_range[:7, 1]
     d = world.data
+    cameras = CameraRenderer(world.model, cams)  # the frames as the world renders them (its tessellation)
     for k in range(args.posture_sets):
         d.qpos[:7] = rng.uniform(lo, hi)
         mujoco.mj_forward(world.model, d)
         stamp = world.time_ns + (k + 1) * 16_666_667  # a new capture time for every set
-        frames = [type("F", (), {"camera": n, "stamp_ns": stamp, "image": world.render(n)})() for n in cams.names]
+        frames = cameras.render(FrameSnapshot(k, stamp, d.qpos.copy(), d.geom_xpos[ball].copy()))
         evaluate(core, vis, frames, d.geom_xpos[ball].copy(), None, st)
+    cameras.close()
     world.close()
     st.counters = core.counters  # type: ignore[attr-defined]
     return st
@@ -203,6 +215,7 @@ def report(args: argparse.Namespace, st: Stats) -> None:
     fovy = f", cameras' fovy {args.fovy} deg" if args.fovy else ""
     rows = [
         ("resolution", f"{args.width}x{args.height}{fovy}", ""),
+        ("tessellation (slices, stacks)", str(tuple(args.tessellation)) if args.tessellation else "the scene's", ""),
         ("balls served / frame sets", f"{args.balls} / {st.sets_total}", ""),
         ("sets with >= 2 cameras seeing the ball", f"{st.sets_two_seen}", ""),
         ("detection rate on those", f"{100 * rate:.2f} %", ">= 99 %"),
@@ -267,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--posture-sets", type=int, default=200, help="frame sets of random arm postures, no ball")
     p.add_argument("--fovy", type=float, default=None, help="what-if: override the vision cameras' fovy [deg]")
     p.add_argument("--no-track", action="store_true", help="search the whole image in every frame")
+    p.add_argument("--tessellation", type=int, nargs=2, metavar=("SLICES", "STACKS"),
+                   help="the cameras' tessellation of curved geoms (sim_bridge.camera_tessellation; default: "
+                        "the scene's)")
     p.add_argument("--png", default="out/vision_accuracy.png", help="plot file; '' for none")
     args = p.parse_args(argv)
     args.png = Path(args.png) if args.png else None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -10,7 +11,7 @@ from interfaces.graph import LOCKSTEP_PARTICIPANTS, RUN_MODES
 from runtime.config import Range, check_ranges, load_config
 
 if TYPE_CHECKING:
-    from sim_bridge.world import WorldConfig
+    from sim_bridge.world import CameraConfig, WorldConfig
 
 
 
@@ -21,6 +22,18 @@ class SimBridgeConfig:
     render: bool = True  #: render and publish the vision cameras
     camera_width: int = 640  #: [px]
     camera_height: int = 480  #: [px]
+    #: Realtime: (slices, stacks) of the curved geoms in the cameras' pictures (sim_bridge/world.py
+    #: CameraConfig), for a cheaper render; absent: the scene's (MuJoCo's 28 / 16). Lockstep (and the in-process
+    #: harness) always renders the scene's, so that its frames, and so its results, stay what they were.
+    camera_tessellation: tuple[int, int] | None = None
+    #: Mesa llvmpipe's rasteriser threads (LP_NUM_THREADS, set as the process starts, before any GL context);
+    #: 0: the render thread rasterises itself. Helper threads cost more CPU than they save at camera sizes,
+    #: and they run on the normal scheduler whatever the render thread's priority.
+    render_threads: int = 0
+    #: Realtime: Linux SCHED_FIFO priority of the render thread (0: the normal scheduler), below every
+    #: priority of [scheduling] so that frames never delay a control tick, but above the rest of the machine
+    #: so that every 60 Hz frame set is rendered. Where the OS refuses it: a warning, the normal scheduler.
+    render_priority: int = 0
     magnus: bool = False  #: spin lift on the ball
     serve_period_s: float = 0.0  #: > 0: serve a launcher ball every this many seconds of sim time
     first_serve_s: float = 0.5  #: sim time of the first automatic serve [s]
@@ -53,7 +66,8 @@ class SimBridgeConfig:
                      first_serve_s=Range(ge=0.0, le=3600.0), balls=Range(ge=0, le=1_000_000),
                      duration_s=Range(ge=0.0, le=1e7), decision_latency_ms=Range(ge=0.0, le=1000.0),
                      answer_timeout_s=Range(gt=0.0, le=3600.0), startup_timeout_s=Range(gt=0.0, le=3600.0),
-                     torque_delay_ticks=Range(ge=0, le=10))
+                     torque_delay_ticks=Range(ge=0, le=10), camera_tessellation=Range(ge=3, le=256),
+                     render_threads=Range(ge=0, le=64), render_priority=Range(ge=0, le=99))
         bad = [p for p in self.wait_for if p not in LOCKSTEP_PARTICIPANTS]
         if bad:
             raise ValueError(f"sim_bridge.wait_for: {bad} are not lockstep participants {LOCKSTEP_PARTICIPANTS}")
@@ -98,6 +112,13 @@ class SimBridgeConfig:
         return WorldConfig(**scene, render=self.render, defer_rendering=True, magnus=self.magnus,
                            cameras=CameraConfig(width=self.camera_width, height=self.camera_height),
                            launcher=LauncherConfig(protocol=self.serve_protocol))
+
+    def camera_config(self, mode: str) -> CameraConfig:
+        """The cameras as the node renders them in run mode `mode`: `camera_tessellation` in realtime only."""
+        cameras = self.world_config().cameras
+        if mode == "realtime" and self.camera_tessellation is not None:
+            return dataclasses.replace(cameras, tessellation=self.camera_tessellation)
+        return cameras
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> SimBridgeConfig:

@@ -21,6 +21,7 @@ every draw: the bounce area read literally, reachable or not.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -39,9 +40,23 @@ PROTOCOLS = ("playable", "whole_court")
 #: A solve's rollouts fly this far past the aimed touch-down time [s]: the aim is judged at that time, and
 #: the net crossing lies before it (the ball only ever moves toward -y).
 FLY_PAST_TARGET_S = 0.01
-#: plane_pass first flies this long after the bounce [s] and the full 1.5 s only if the ball is not past
-#: the plane by then: the answer is the same (the integration does not depend on where it stops).
-PLANE_PASS_FIRST_S = 0.6
+#: plane_pass first flies this long after the bounce [s], and on in pieces of PLANE_PASS_CHUNK_STEPS up to
+#: the full 1.5 s only while the ball is not past the plane: the answer is the same (the integration does
+#: not depend on where it stops).
+PLANE_PASS_FIRST_S = 0.4
+PLANE_PASS_CHUNK_STEPS = 200
+#: A cheap look ahead at each draw of the "playable" protocol: the nested solve in a copy of the ball-only
+#: model with this many times its time step (an eighth of the steps per rollout) ...
+COARSE_STEP_FACTOR = 16
+#: ... to this many times the launcher's tolerance, then plane_pass from its flight. A draw whose look-ahead
+#: misses the plane's window by far (PREDICTION_MARGIN_M), or bounces twice far before it, is rejected
+#: without its solve in the world's step; every other draw is solved and judged exactly as without the
+#: look-ahead, so the serves stay the same, bit for bit. The look-ahead errs by a centimetre or two.
+COARSE_TOLERANCE_FACTOR = 20.0
+PREDICTION_MARGIN_M = 0.1
+#: plane_pass, after a solve, starts from the solve's free flight this long before the touch-down [s]: the
+#: flight before it needs no table (the ball cannot touch it yet), so it is not flown twice.
+PLANE_PASS_LEAD_S = 0.01
 #: The hall a served ball must start in, W [m]: the ITTF's minimum playing space (14 m long, 7 m wide,
 #: 5 m high above the floor) around the table, centred on it. A serve outside it is no serve of this world.
 HALL_X, HALL_Y, HALL_Z = (-3.5, 3.5), (-7.0, 7.0), (FLOOR_Z, FLOOR_Z + 5.0)
@@ -121,7 +136,7 @@ class Launcher:
         # Free flight only (drag, Magnus): the arm plays no part before the first bounce, and without
         # contacts a poor first guess (through the net or onto the launcher's side) stays smooth. Bodies and
         # geoms the ball cannot touch go too: they do not change its flight, and each rollout step is
-        # cheaper without them (a playable serve takes some 75 rollouts).
+        # cheaper without them (a playable serve takes some 24 rollouts of this model, and 44 of a coarse copy).
         for camera in list(spec.cameras):
             spec.delete(camera)
         for body in ("wam_base", "launcher", "camera_target", "spectator_target"):
@@ -135,11 +150,16 @@ class Launcher:
         spec.delete(spec.body("table"))
         self._model = spec.compile()
         self._model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT  # nothing to touch in free flight
-        for model in (self._model, self._table_model):
+        self._coarse_model = copy.copy(self._model)
+        self._coarse_model.opt.timestep *= COARSE_STEP_FACTOR
+        for model in (self._model, self._table_model, self._coarse_model):
             set_ball_aerodynamics(model, magnus)
         self._data = mujoco.MjData(self._model)
+        self._coarse_data = mujoco.MjData(self._coarse_model)
         self._table_data = mujoco.MjData(self._table_model)
         self.rejected = 0  #: draws rejected so far by the protocol (failed solves included)
+        #: the last solve's serve, flight time and full state before its bounce (for plane_pass)
+        self._solved: tuple[BallState, float, np.ndarray] | None = None
         self.solve_failures = 0  #: draws redrawn because no launch reaches their target (LaunchSolveError)
 
     def draw(self) -> tuple[BallState, Aim]:
@@ -147,11 +167,16 @@ class Launcher:
 
         A target whose launch cannot be solved (a bounce just behind the net at a height the flight cannot
         make, for one) is drawn again from the same generator, like a draw the protocol rejects: the stream
-        stays seeded and reproducible, and a seed never stops the world. `solve_failures` counts them."""
+        stays seeded and reproducible, and a seed never stops the world. `solve_failures` counts them.
+        "playable" looks ahead first (COARSE_STEP_FACTOR): most draws it rejects are rejected without their
+        solve; what it returns is what the solve and plane_pass alone return."""
         c = self.config
         for rejected in range(c.max_draws):
             target = (self._rng.uniform(*c.bounce_x), self._rng.uniform(*c.bounce_y))
             h_net = self._rng.uniform(*c.net_height)
+            if c.protocol == "playable" and self._surely_rejected(target, h_net):
+                self.rejected += 1
+                continue
             try:
                 state, aim = self.solve(target, h_net)
             except LaunchSolveError:
@@ -159,39 +184,98 @@ class Launcher:
                 self.rejected += 1
                 continue
             pass_xz = self.plane_pass(state, aim.flight_time)
-            if c.protocol == "whole_court" or (pass_xz is not None and c.pass_x[0] <= pass_xz[0] <= c.pass_x[1]
-                                              and pass_xz[1] >= c.pass_z_min):
+            if c.protocol == "whole_court" or self._passes(pass_xz):
                 return state, dataclasses.replace(aim, pass_xz=pass_xz, rejected_before=rejected)
             self.rejected += 1
         raise LaunchSolveError(f"{c.max_draws} draws in a row do not pass the plane y = {c.pass_plane_y} m in "
                                f"x {c.pass_x}, z >= {c.pass_z_min} m or cannot be solved: the launcher "
                                "protocol cannot be met")
 
-    def plane_pass(self, state: BallState, flight_time: float) -> tuple[float, float] | None:
+    def _passes(self, pass_xz: tuple[float, float] | None, margin: float = 0.0) -> bool:
+        """Whether a plane pass is in the protocol's window (widened by `margin` [m] on every side)."""
+        c = self.config
+        return pass_xz is not None and (c.pass_x[0] - margin <= pass_xz[0] <= c.pass_x[1] + margin
+                                        and pass_xz[1] >= c.pass_z_min - margin)
+
+    def _surely_rejected(self, target: tuple[float, float], h_net: float) -> bool:
+        """The look-ahead: True when the coarse solve's ball, flown on with the table in the world's step, misses
+        the plane's window by more than PREDICTION_MARGIN_M or bounces a second time more than that before
+        the plane. Anything closer, and a look-ahead that cannot solve, goes to the real solve."""
+        try:
+            state, aim, flight = self._solve_nested(target, h_net, coarse=True)
+        except LaunchSolveError:
+            return False
+        traj = self._fly_on(_before_bounce(flight, aim.flight_time), aim.flight_time)
+        y_plane, margin = self.config.pass_plane_y, PREDICTION_MARGIN_M
+        y = traj[:, 2]
+        bounces = _table_bounces(traj) + 1
+        past = np.nonzero(y <= y_plane)[0]
+        if past.size and past[0] > 0 and np.count_nonzero(bounces < past[0]) == 1:
+            return not self._passes(_crossing(traj, y_plane, int(past[0])), margin)
+        # bounced twice before the plane (or never gets there): sure only when far from the plane
+        second = bounces[1] if bounces.size >= 2 else len(traj) - 1
+        return bool(y[second] > y_plane + margin)
+
+    def plane_pass(self, state: BallState, flight_time: float,
+                   before_bounce: np.ndarray | None = None) -> tuple[float, float] | None:
         """Where (x, z) [m] the ball, flown on with the table after its first bounce, crosses the virtual plane.
 
         None when it bounces on the table a second time first, or never gets there within 1.5 s of the bounce.
+        `before_bounce`: the ball's full physics state (MuJoCo's mjSTATE_FULLPHYSICS, time included) on its
+        free flight from `state` before the bounce, to fly on from there instead of from the launch (the same
+        answer, bit for bit: the table changes nothing before the ball touches it); by default the one of
+        the last `solve`, when `state` is what it returned.
         """
-        m, d = self._table_model, self._table_data
-        p0, v0, w0 = np.array(state.p_WB), np.array(state.v_WB), np.array(state.w_WB)
-        traj = _rollout(m, d, p0, v0, w0, flight_time + PLANE_PASS_FIRST_S)
-        if traj[-1, 2] > self.config.pass_plane_y:
-            traj = _rollout(m, d, p0, v0, w0, flight_time + 1.5)
-        t, x, y, z = traj.T
-        over_table = (np.abs(x) < TABLE_HALF_X) & (np.abs(y) < TABLE_HALF_Y)
-        falling = np.diff(z) < 0.0
-        bounce_steps = np.nonzero(falling[:-1] & ~falling[1:] & over_table[1:-1] & (z[1:-1] < 2 * BALL_RADIUS))[0]
+        if before_bounce is None and self._solved is not None and self._solved[:2] == (state, flight_time):
+            before_bounce = self._solved[2]
+        if before_bounce is None:
+            m, d = self._table_model, self._table_data
+            mujoco.mj_resetData(m, d)
+            _set_ball(d, np.array(state.p_WB), np.array(state.v_WB), np.array(state.w_WB))
+            before_bounce = _full_state(m, d)
+        traj = self._fly_on(np.asarray(before_bounce, dtype=float), flight_time)
+        y = traj[:, 2]
         past = np.nonzero(y <= self.config.pass_plane_y)[0]
         if past.size == 0 or past[0] == 0:
             return None
         i = int(past[0])
-        if np.count_nonzero(bounce_steps + 1 < i) != 1:
+        if np.count_nonzero(_table_bounces(traj) + 1 < i) != 1:
             return None
-        s = (y[i - 1] - self.config.pass_plane_y) / (y[i - 1] - y[i])
-        return float(x[i - 1] + s * (x[i] - x[i - 1])), float(z[i - 1] + s * (z[i] - z[i - 1]))
+        return _crossing(traj, self.config.pass_plane_y, i)
+
+    def _fly_on(self, start: np.ndarray, flight_time: float) -> np.ndarray:
+        """The ball with the table from full state `start` (its time included) up to 1.5 s after `flight_time`
+        [s], or less: rows (t, x, y, z) up to the first past the plane, or up to a second bounce before it."""
+        m, d = self._table_model, self._table_data
+        t_start, dt = float(start[0]), m.opt.timestep
+        steps = int((flight_time + 1.5 - t_start) / dt) + 1  # the whole flight, if the ball never gets there
+        first = min(steps, int((flight_time + PLANE_PASS_FIRST_S - t_start) / dt) + 1)
+        states, _ = rollout.rollout(m, d, start[None, :], nstep=first)
+        chunks = [start[None, :4], states[0][:, :4]]
+        done = first
+        # on in pieces until the ball is past the plane (or has bounced twice before it): continuing from the
+        # last state and its warm start is the same integration as one long rollout, bit for bit
+        while done < steps and chunks[-1][-1, 2] > self.config.pass_plane_y:
+            if _table_bounces(np.vstack(chunks)).size >= 2:
+                break  # bounced again before the plane, whatever comes later
+            n = min(steps - done, PLANE_PASS_CHUNK_STEPS)
+            states, _ = rollout.rollout(m, d, states[0][-1][None, :], nstep=n,
+                                        initial_warmstart=d.qacc_warmstart[None, :].copy())
+            chunks.append(states[0][:, :4])
+            done += n
+        return np.vstack(chunks)
 
     def solve(self, bounce_target_W: tuple[float, float], net_height: float) -> tuple[BallState, Aim]:
-        """Launch velocity so that the ball crosses y = 0 at `net_height` and touches down on the target.
+        """Launch velocity so that the ball crosses y = 0 at `net_height` and touches down on the target
+        (`_solve_nested`)."""
+        state, aim, flight = self._solve_nested(bounce_target_W, net_height)
+        self._solved = (state, aim.flight_time, _before_bounce(flight, aim.flight_time))
+        return state, aim
+
+    def _solve_nested(self, bounce_target_W: tuple[float, float], net_height: float,
+                      coarse: bool = False) -> tuple[BallState, Aim, np.ndarray]:
+        """`solve` (in the coarse model, to COARSE_TOLERANCE_FACTOR times the tolerance, with `coarse`), and the
+        full states of the solved flight.
 
         Two nested one-dimensional problems that are both well conditioned: for a flight time T, the
         velocity that puts the ball on the target at T (a fixed-point iteration that moves the drag-free
@@ -199,58 +283,99 @@ class Launcher:
         (secant iteration). Each evaluation is one rollout of the ball-only model.
         """
         c = self.config
+        tolerance = c.tolerance * (COARSE_TOLERANCE_FACTOR if coarse else 1.0)
         p0 = np.array(c.p_mouth_W, dtype=float)
         target = np.array([bounce_target_W[0], bounce_target_W[1], BALL_RADIUS])
         _, t_free = _drag_free_launch(p0, np.array([target[0], target[1], net_height]))
         aim_offset = np.zeros(3)  # drag correction of the aim point, carried over between flight times
 
-        def flight(T: float) -> tuple[np.ndarray, float, np.ndarray]:
+        def flight(T: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
             nonlocal aim_offset
             for _ in range(c.max_iterations):
                 v = _ballistic_velocity(p0, target + aim_offset, T)
-                traj = self._fly(p0, v, T + FLY_PAST_TARGET_S)
+                states = self._fly(p0, v, T + FLY_PAST_TARGET_S, coarse)
+                traj = states[:, :4]
                 miss = _position_at(traj, T) - target
-                if np.max(np.abs(miss)) < 0.25 * c.tolerance:
+                if np.max(np.abs(miss)) < 0.25 * tolerance:
                     break
                 aim_offset = aim_offset - miss
             else:
                 raise LaunchSolveError(f"no launch reaches {bounce_target_W} in {T:.3f} s (miss {miss} m)")
-            return v, _net_height(traj), miss
+            return v, _net_height(traj), miss, states
 
         T0, T1 = t_free, t_free * 1.05
-        v, z0, miss = flight(T0)
+        v, z0, miss, states = flight(T0)
         for _ in range(c.max_iterations):
-            if abs(z0 - net_height) < c.tolerance:
+            if abs(z0 - net_height) < tolerance:
                 break
-            v1, z1, miss1 = flight(T1)
+            v1, z1, miss1, states1 = flight(T1)
             if z1 == z0:
                 break
-            T0, T1, z0, v, miss = T1, T1 + (net_height - z1) * (T1 - T0) / (z1 - z0), z1, v1, miss1
-        if abs(z0 - net_height) >= c.tolerance:
+            T0, T1, z0, v, miss, states = T1, T1 + (net_height - z1) * (T1 - T0) / (z1 - z0), z1, v1, miss1, states1
+        if abs(z0 - net_height) >= tolerance:
             raise LaunchSolveError(f"launch for bounce {bounce_target_W}, net height {net_height:.3f} m did not "
                                    f"converge: net height {z0:.4f} m")
         state = BallState(tuple(p0.tolist()), tuple(v.tolist()), tuple(float(w) for w in c.spin_W))
         achieved = target + miss
         return state, Aim((float(target[0]), float(target[1])), float(net_height),
-                          (float(achieved[0]), float(achieved[1])), float(z0), float(T0))
+                          (float(achieved[0]), float(achieved[1])), float(z0), float(T0)), states
 
-    def _fly(self, p0: np.ndarray, v0: np.ndarray, duration: float) -> np.ndarray:
-        """Free flight of the ball from p0 with v0 for `duration` [s]: rows (t, x, y, z)."""
-        return _rollout(self._model, self._data, p0, v0, np.array(self.config.spin_W), duration)
+    def _fly(self, p0: np.ndarray, v0: np.ndarray, duration: float, coarse: bool = False) -> np.ndarray:
+        """Free flight of the ball from p0 with v0 for `duration` [s] (in the coarse model): full states, rows
+        starting (t, x, y, z)."""
+        model, data = (self._coarse_model, self._coarse_data) if coarse else (self._model, self._data)
+        return _full_rollout(model, data, p0, v0, np.array(self.config.spin_W), duration)
 
 
-def _rollout(model: mujoco.MjModel, data: mujoco.MjData, p0: np.ndarray, v0: np.ndarray, w0: np.ndarray,
-             duration: float) -> np.ndarray:
-    """The ball from p0 [m] with v0 [m/s] and spin w0 [rad/s] for `duration` [s] in `model`: rows (t, x, y, z)."""
-    mujoco.mj_resetData(model, data)
+def _set_ball(data: mujoco.MjData, p0: np.ndarray, v0: np.ndarray, w0: np.ndarray) -> None:
     data.qpos[:3] = p0
     data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
     data.qvel[:3] = v0
     data.qvel[3:6] = w0
-    state0 = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
-    mujoco.mj_getState(model, data, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+
+
+def _full_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    state = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    return state
+
+
+def _rollout_from(model: mujoco.MjModel, data: mujoco.MjData, state0: np.ndarray, duration: float) -> np.ndarray:
+    """From full physics state `state0` for `duration` [s] in `model`: every state, the first included
+    (rows start with t, x, y, z)."""
     states, _ = rollout.rollout(model, data, state0[None, :], nstep=int(duration / model.opt.timestep) + 1)
-    return np.vstack([state0[None, :4], states[0][:, :4]])
+    return np.vstack([state0[None, :], states[0]])
+
+
+def _full_rollout(model: mujoco.MjModel, data: mujoco.MjData, p0: np.ndarray, v0: np.ndarray, w0: np.ndarray,
+                  duration: float) -> np.ndarray:
+    """The ball from p0 [m] with v0 [m/s] and spin w0 [rad/s] for `duration` [s] in `model`: full states."""
+    mujoco.mj_resetData(model, data)
+    _set_ball(data, p0, v0, w0)
+    return _rollout_from(model, data, _full_state(model, data), duration)
+
+
+def _table_bounces(traj: np.ndarray) -> np.ndarray:
+    """Indices j such that row j + 1 of rows (t, x, y, z) is a bounce on the table: the ball stops falling
+    there, low over the table."""
+    _, x, y, z = traj.T
+    over_table = (np.abs(x) < TABLE_HALF_X) & (np.abs(y) < TABLE_HALF_Y)
+    falling = np.diff(z) < 0.0
+    return np.nonzero(falling[:-1] & ~falling[1:] & over_table[1:-1] & (z[1:-1] < 2 * BALL_RADIUS))[0]
+
+
+def _before_bounce(flight: np.ndarray, flight_time: float) -> np.ndarray:
+    """The full state in `flight` (a free flight's states, one per step from t = 0) PLANE_PASS_LEAD_S before
+    the touch-down at `flight_time` [s]."""
+    dt = (flight[-1, 0] - flight[0, 0]) / (len(flight) - 1)
+    return flight[max(0, int((flight_time - PLANE_PASS_LEAD_S - flight[0, 0]) / dt))]
+
+
+def _crossing(traj: np.ndarray, y_plane: float, i: int) -> tuple[float, float]:
+    """(x, z) [m] where rows (t, x, y, z) cross y = y_plane between rows i - 1 and i (linear)."""
+    _, x, y, z = traj.T
+    s = (y[i - 1] - y_plane) / (y[i - 1] - y[i])
+    return float(x[i - 1] + s * (x[i] - x[i - 1])), float(z[i - 1] + s * (z[i] - z[i - 1]))
 
 
 def _ballistic_velocity(p0: np.ndarray, p1: np.ndarray, T: float, g: float = 9.81) -> np.ndarray:

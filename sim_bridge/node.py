@@ -34,6 +34,8 @@ in the log.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import dataclasses
 import os
 import queue
@@ -55,7 +57,7 @@ from interfaces.messages import (
     ServeCommand,
     SimStatus,
 )
-from runtime.deployment import build
+from runtime.deployment import ConfigError, build, realtime_priority
 from runtime.lockstep import FrameBarrier, answered_tick
 from runtime.service import Service, run_node, set_thread_priority
 from sim_bridge.config import SimBridgeConfig
@@ -169,10 +171,22 @@ class _Inbox:
             return self.alive != before
 
 
+def name_os_thread(name: str) -> None:
+    """Name the calling thread for the OS too (top -H, /proc/PID/task/TID/comm; 15 bytes at most), so that
+    its CPU can be told from the other threads' (Python's names stay inside Python)."""
+    with contextlib.suppress(OSError, AttributeError):  # not Linux: a name is only a convenience
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+
+
+def _draw_thread_start() -> None:
+    name_os_thread("sim-launcher")
+    set_thread_priority(0)
+
+
 class _NextDraw:
     """The launcher's next serves, drawn in a worker thread while the world steps.
 
-    A playable serve takes about 0.15 s of launch solves (most draws are rejected), some many times that;
+    A playable serve takes about 0.06 s of launch solves (most draws are rejected), some many times that;
     MuJoCo's rollout releases the GIL, so drawing ahead keeps that off the tick loop. `AHEAD` serves are
     kept ready: in realtime the worker runs on the normal scheduler behind the realtime services, and a
     serve that is not ready stalls the ticks. Draws are taken in the order they are made, from the one
@@ -184,8 +198,7 @@ class _NextDraw:
     def __init__(self, launcher: Launcher) -> None:
         self._launcher = launcher
         # normal scheduling: a realtime-priority bridge must not let its draws delay the ticks
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="launcher", initializer=set_thread_priority,
-                                        initargs=(0,))
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="launcher", initializer=_draw_thread_start)
         self._next: deque[Future[tuple[BallState, Aim]]] = deque(
             self._pool.submit(launcher.draw) for _ in range(self.AHEAD))
 
@@ -233,10 +246,13 @@ class SimBridge:
             from sim_bridge.pucks import expose_arm
 
             self._pub_state = expose_arm(config.pucks_dir, self._pub_state, self.inbox.on_torque, lockstep, s.log)
-        # Frames are rendered in their own thread (MuJoCo releases the GIL while rendering), so a 5-10 ms
-        # render never stalls the 2 ms control loop; snapshots keep the picture at its capture time.
+        # Frames are rendered in their own thread (MuJoCo releases the GIL while rendering), so a 4 ms
+        # render never stalls the 2 ms control loop; snapshots keep the picture at its capture time. In
+        # realtime the thread runs on SCHED_FIFO below the main loop (config.render_priority), so that the
+        # frame sets are rendered at 60 Hz on a busy machine without delaying a tick.
         self._snapshots: queue.Queue[FrameSnapshot | None] = queue.Queue()
         self._render_thread = threading.Thread(target=self._render_loop, name="render", daemon=True)
+        self._renderer_ready = threading.Event()  # its GL context is made: frame sets from now on are rendered
         self._next_calibration_ns = 0
         self._answered_tick = -1  # realtime: the tick whose answer is in force
         self._answered_ns = 0  # realtime: sim time at which that answer was first applied
@@ -265,6 +281,7 @@ class SimBridge:
         end_ns = int(cfg.duration_s * 1e9) if cfg.duration_s > 0 else None
         if cfg.render:
             self._render_thread.start()
+            self._renderer_ready.wait(30.0)  # the GL context's start (~0.1 s) must not drop the first frame sets
         self._watch_thread.start()
         self.service.ready(mode=cfg.mode, seed=cfg.seed, cameras=",".join(self.world.config.cameras.names))
         if lockstep:
@@ -342,13 +359,15 @@ class SimBridge:
         return answer[1]
 
     def _serve_due(self, t_k: int) -> None:
-        with self.inbox.cond:
-            commands = [c for c in self.inbox.serves if c.stamp_ns <= t_k]
-            for c in commands:
-                self.inbox.serves.remove(c)
-        from sim_bridge.launcher import BallState, check_serve
-
+        commands: list[ServeCommand] = []
+        if self.inbox.serves:  # nearly every tick has none: no lock taken (a deque's length is read atomically)
+            with self.inbox.cond:
+                commands = [c for c in self.inbox.serves if c.stamp_ns <= t_k]
+                for c in commands:
+                    self.inbox.serves.remove(c)
         for cmd in commands:
+            from sim_bridge.launcher import BallState, check_serve
+
             if cmd.mode == "launcher":
                 state, aim = self._next_draw.take()
                 self.world.serve(state, ball_id=cmd.ball_id, aim=aim)
@@ -383,9 +402,12 @@ class SimBridge:
     def _render_loop(self) -> None:
         from sim_bridge.world import CameraRenderer
 
-        set_thread_priority(0)  # frames are not worth a late tick; GL's own threads start from here
-        renderer = CameraRenderer(self.world.model, self.world.config.cameras)
+        name_os_thread("sim-render")
+        self._set_render_priority()
+        renderer = None
         try:
+            renderer = CameraRenderer(self.world.model, self.config.camera_config(self.config.mode))
+            self._renderer_ready.set()
             while (snapshot := self._snapshots.get()) is not None:
                 if self.config.mode != "lockstep":
                     # realtime: a frame rendered late is worth nothing; render the newest, drop the rest
@@ -401,7 +423,22 @@ class SimBridge:
             self.service.log.exception("render thread failed", extra={"fields": {"error": repr(exc)}})
             self.service.count("render_errors")
         finally:
-            renderer.close()
+            self._renderer_ready.set()
+            if renderer is not None:
+                renderer.close()
+
+    def _set_render_priority(self) -> None:
+        """The render thread's scheduler (config.render_priority; GL's own threads, if any, start from here).
+        Realtime: SCHED_FIFO below every service's main loop, so that the frame sets of 60 Hz get a core when
+        they need it (on the normal scheduler they starved behind four SCHED_FIFO processes) but never
+        delay a tick. Lockstep: the normal scheduler, as the whole process (every frame set is rendered
+        anyway, and waited for)."""
+        priority = self.config.render_priority if self.config.mode == "realtime" else 0
+        refusal = set_thread_priority(priority)
+        if priority > 0:
+            (self.service.warning if refusal else self.service.info)(
+                f"render thread: realtime priority {priority} "
+                + (f"refused ({refusal}); on the normal scheduler" if refusal else "on"))
 
     def _publish_step(self, result: Any) -> None:
         for snapshot in result.snapshots:
@@ -657,10 +694,34 @@ def _config(doc: dict[str, Any], args: argparse.Namespace) -> SimBridgeConfig:
                        ("serves_file", args.serves), ("serve_protocol", args.serve_protocol)):
         if value is not None:
             table[key] = value
-    return build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
+    config = build({"sim_bridge": table, "_path": doc["_path"]}, "sim_bridge", SimBridgeConfig.from_toml)
+    check_render_priority(doc, config)
+    return config
+
+
+def check_render_priority(doc: dict[str, Any], config: SimBridgeConfig) -> None:
+    """The render thread must stay below every realtime service's main loop ([scheduling]), or a frame set
+    could delay a tick: ConfigError naming the file and the field otherwise."""
+    priorities = {s.name: realtime_priority(doc, s.name) for s in graph.services_in("sim")}
+    above = {name: p for name, p in priorities.items() if 0 < p <= config.render_priority}
+    if config.render_priority > 0 and above:
+        raise ConfigError(f"{doc['_path']}: sim_bridge.render_priority = {config.render_priority} must be below "
+                          f"every realtime priority of [scheduling] (not above or equal to {above})")
+
+
+def prepare_rendering(config: SimBridgeConfig, environ: Any = os.environ) -> None:
+    """Before the process's first GL context: offscreen rendering (EGL unless MUJOCO_GL says otherwise) and
+    Mesa's rasteriser threads from `config.render_threads` (LP_NUM_THREADS is read once, when Mesa starts)."""
+    environ.setdefault("MUJOCO_GL", "egl")
+    environ["LP_NUM_THREADS"] = str(config.render_threads)
+
+
+def _start(config: SimBridgeConfig, service: Service) -> SimBridge:
+    prepare_rendering(config)
+    return SimBridge(config, service)
 
 
 def main(argv: list[str] | None = None) -> int:
     return run_node("sim_bridge", "The simulated world on the bus.", argv, _config,
-                    lambda config, service, _lockstep: SimBridge(config, service), errors=(AnswerTimeoutError,),
+                    lambda config, service, _lockstep: _start(config, service), errors=(AnswerTimeoutError,),
                     add_arguments=_arguments)

@@ -8,6 +8,7 @@ the period. Everything it reports carries the simulation time in integer nanosec
 
 from __future__ import annotations
 
+import copy
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +41,10 @@ class CameraConfig:
     width: int = 640  #: [px]
     height: int = 480  #: [px]
     fps: int = 60  #: frames per second of simulated time
+    #: (slices, stacks) of the curved geoms (ball, capsules, cylinders) in the cameras' own model copy
+    #: (MuJoCo's vis.quality.numslices / numstacks); None: the scene's (MuJoCo's 28 / 16). Fewer triangles
+    #: make a frame set cheaper to rasterise; benchmarks/vision_accuracy.py checks what vision loses.
+    tessellation: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -74,14 +79,26 @@ class StepResult:
     snapshots: list[FrameSnapshot] = field(default_factory=list)  #: frame sets to render (defer_rendering)
 
 
+def camera_model(model: mujoco.MjModel, cameras: CameraConfig) -> mujoco.MjModel:
+    """A copy of `model` for rendering `cameras` only: its offscreen buffer is the cameras' size (the scene's
+    1280x720 is for videos, and the software rasteriser clears the whole buffer for every image: same
+    pixels, less work) and its curved geoms have `cameras.tessellation`. `model` itself stays as it is."""
+    own = copy.copy(model)  # a deep copy (mj_copyModel): the world's model is never touched
+    own.vis.global_.offwidth, own.vis.global_.offheight = cameras.width, cameras.height
+    if cameras.tessellation is not None:
+        own.vis.quality.numslices, own.vis.quality.numstacks = cameras.tessellation
+    return own
+
+
 class CameraRenderer:
-    """Renders the vision cameras of a snapshot with its own MjData, so it can run in its own thread."""
+    """Renders the vision cameras of a snapshot with its own model copy (`camera_model`) and MjData, so it
+    can run in its own thread."""
 
     def __init__(self, model: mujoco.MjModel, cameras: CameraConfig) -> None:
-        self.model = model
+        self.model = camera_model(model, cameras)
         self.cameras = cameras
-        self.data = mujoco.MjData(model)
-        self._renderer = mujoco.Renderer(model, cameras.height, cameras.width)
+        self.data = mujoco.MjData(self.model)
+        self._renderer = mujoco.Renderer(self.model, cameras.height, cameras.width)
 
     def render(self, snapshot: FrameSnapshot) -> list[CameraFrame]:
         """One rgb8 CameraFrame per camera, as the bus carries it (`frame.image()` is a view of its pixels)."""
@@ -102,6 +119,13 @@ class CameraRenderer:
 
 class SceneFileError(ValueError):
     """A scene file (scene.xml, or the wam7.xml it includes) that is missing or not the world; names the file."""
+
+
+def _index(addresses) -> slice | np.ndarray:
+    """Addresses into qpos or qvel as a slice when they are consecutive (a slice is several times cheaper to
+    read and write at 500 Hz than fancy indexing), else as an index array."""
+    a = np.array(list(addresses))
+    return slice(int(a[0]), int(a[-1]) + 1) if np.array_equal(a, np.arange(a[0], a[0] + a.size)) else a
 
 
 def _compile_scene(path: Path) -> mujoco.MjModel:
@@ -162,8 +186,8 @@ class SimWorld:
                              f"step {self._physics_step_ns} ns")
         self._substeps = config.control_period_ns // self._physics_step_ns
         set_ball_aerodynamics(m, config.magnus)
-        self._arm_qpos = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
-        self._arm_dof = np.array([m.joint(j).dofadr[0] for j in ARM_JOINTS])
+        self._arm_qpos = _index(m.joint(j).qposadr[0] for j in ARM_JOINTS)
+        self._arm_dof = _index(m.joint(j).dofadr[0] for j in ARM_JOINTS)
         ball = m.joint("ball_free")
         self._ball_qpos, self._ball_dof = int(ball.qposadr[0]), int(ball.dofadr[0])
         self._ball_geom = m.geom("ball").id
@@ -258,9 +282,10 @@ class SimWorld:
             q_braked = self.data.qpos[self._arm_qpos].copy()
         else:
             tau = np.asarray(tau, dtype=float)
-            if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+            if tau.shape != (7,) or not np.isfinite(tau).all():
                 raise ValueError(f"tau must be 7 finite torques [N m] or None (brakes), got {tau!r}")
-            self._tau_applied = np.clip(tau, -self.tau_max, self.tau_max)
+            # np.clip's values at a few times the cost (500 Hz: its wrappers were a tenth of a step's time)
+            self._tau_applied = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
         self.data.ctrl[:] = self._tau_applied
         outcomes, self._pending_outcomes = self._pending_outcomes, []
         frames: list[CameraFrame] = []

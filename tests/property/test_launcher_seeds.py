@@ -49,6 +49,9 @@ class DragFreeLauncher(Launcher):
         state = BallState(tuple(p0.tolist()), tuple(v.tolist()))
         return state, Aim(bounce_target_W, net_height, bounce_target_W, net_height, t_b)
 
+    def _surely_rejected(self, bounce_target_W: tuple[float, float], net_height: float) -> bool:
+        return False  # no look-ahead: every draw goes to the stand-in solve and plane_pass
+
     def plane_pass(self, state: BallState, flight_time: float) -> tuple[float, float] | None:
         """A stand-in rule of the same shape: deep bounces pass the plane, near the net they do not."""
         x, y = state.v_WB[0] * flight_time + state.p_WB[0], state.v_WB[1] * flight_time + state.p_WB[1]

@@ -147,3 +147,57 @@ def test_the_free_flight_model_holds_only_the_ball():
     free = launcher._model
     assert free.nbody == 2 and free.ngeom == 1 and free.npair == 0  # the world and the ball
     assert launcher._table_model.npair == 1  # the ball and the table top, for where it goes after the bounce
+
+
+def test_plane_pass_from_the_solves_flight_is_the_one_from_the_launch():
+    """draw() flies plane_pass on from the solve's free flight just before the bounce instead of from the
+    launch: the same answer, bit for bit, as flying the whole way with the table."""
+    from sim_bridge.launcher import BALL_RADIUS, _before_bounce
+
+    launcher = Launcher(DEFAULT_SCENE, LauncherConfig(protocol="whole_court"), np.random.default_rng(5))
+    rng = np.random.default_rng(2)
+    answers = []
+    for _ in range(8):
+        target, h = (rng.uniform(0.0, 0.7), rng.uniform(-1.31, -0.07)), rng.uniform(0.25, 0.40)
+        state, aim, flight = launcher._solve_nested(target, h)
+        before = _before_bounce(flight, aim.flight_time)
+        assert before[0] < aim.flight_time and before[3] > BALL_RADIUS  # in flight, not yet on the table
+        answers.append(launcher.plane_pass(state, aim.flight_time, before))
+        assert answers[-1] == launcher.plane_pass(state, aim.flight_time)
+    assert any(a is None for a in answers) and any(a is not None for a in answers)
+
+
+def test_seed_0_draws_are_those_of_the_launcher_before_its_look_ahead():
+    """The first playable serves of seed 0 as the launcher drew them before the look-ahead and the
+    shortened plane pass (values computed by that code, 2026-12-18): the same, bit for bit."""
+    launcher = Launcher(DEFAULT_SCENE, LauncherConfig(), np.random.default_rng(0))
+    expected = [  # (v_WB [m/s], pass_xz [m], rejected_before)
+        ((1.296084479424725, -7.544614399930547, 1.9701751736811404), (0.5961090792983659, 0.1981170369745992), 0),
+        ((0.5809972326220355, -6.662601196809523, 2.0402798181354465), (0.30259358734601766, 0.10893933972901851), 5),
+        ((0.935574587937533, -5.330284535543252, 2.758133549366028), (0.6090563831058915, 0.09191448404283153), 1)]
+    for v, pass_xz, rejected in expected:
+        state, aim = launcher.draw()
+        assert state.v_WB == v and aim.pass_xz == pass_xz and aim.rejected_before == rejected
+
+
+def test_the_look_ahead_skips_only_draws_that_the_solve_rejects(monkeypatch):
+    """With and without the look-ahead the launcher draws the same serves, bit for bit, and rejects as many
+    draws; the look-ahead has skipped the real solve of most rejected ones."""
+    def draws(look_ahead: bool) -> tuple[list, int, int]:
+        launcher = Launcher(DEFAULT_SCENE, LauncherConfig(), np.random.default_rng(7))
+        skipped = []
+        original = launcher._surely_rejected
+
+        def surely(target, h):
+            sure = original(target, h) if look_ahead else False
+            skipped.append(sure)
+            return sure
+
+        monkeypatch.setattr(launcher, "_surely_rejected", surely)
+        out = [launcher.draw() for _ in range(4)]
+        return out, launcher.rejected, sum(skipped)
+
+    with_look, rejected_with, skipped = draws(True)
+    without, rejected_without, _ = draws(False)
+    assert with_look == without and rejected_with == rejected_without
+    assert skipped >= rejected_with // 2 > 0
