@@ -145,10 +145,22 @@ def quintic_extrema(coeffs: np.ndarray, t_start_s: ArrayLike, t_end_s: ArrayLike
     """Exact extrema of position q [rad] and velocity qd [rad/s] of quintics (6, n) on local [t_start_s, t_end_s].
 
     Columns may be the joints of several segments side by side (each with its own interval), so that a
-    whole trajectory costs two batched eigenvalue calls. Returns (q extrema, qd extrema).
+    whole trajectory costs one batched eigenvalue call per degree. Returns (q extrema, qd extrema).
+
+    The same numbers as `polynomial_extrema` of q and of qd, in one pass: the velocities are put beside the
+    positions as quintics with a zero leading coefficient (solved at their own degree, see _real_roots_in;
+    the extra root candidate is the start, which ties with the start and loses to it), so the roots, the
+    Horner evaluation and the arg-extrema run once for both.
     """
-    return (polynomial_extrema(coeffs, t_start_s, t_end_s),
-            polynomial_extrema(polynomial_derivative(coeffs), t_start_s, t_end_s))
+    coeffs = np.asarray(coeffs, dtype=np.float64)
+    n = coeffs.shape[1]
+    both = np.zeros((coeffs.shape[0], 2 * n))
+    both[:, :n] = coeffs
+    both[:-1, n:] = polynomial_derivative(coeffs)
+    ta = np.broadcast_to(np.asarray(t_start_s, dtype=np.float64), (n,))
+    tb = np.broadcast_to(np.asarray(t_end_s, dtype=np.float64), (n,))
+    e = polynomial_extrema(both, np.concatenate([ta, ta]), np.concatenate([tb, tb]))
+    return Extrema(*(x[:n] for x in e)), Extrema(*(x[n:] for x in e))
 
 
 def first_times_beyond(coeffs: np.ndarray, limit: ArrayLike, upper: ArrayLike, t_start_s: ArrayLike,

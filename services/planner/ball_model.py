@@ -721,6 +721,8 @@ def _outgoing_free(
     h = fl.h
     r = fl.r
     floor = fl.params.floor_z + r
+    if not fl.mag:
+        return _outgoing_free_drag(fl, s, t_max, want_net)[:2]
     rk4 = fl.rk4
     net = None
     land = None
@@ -741,6 +743,72 @@ def _outgoing_free(
         if s1[2] < floor:
             break
     return net, land
+
+
+_Mark = tuple[int, _State, _State]
+"""(step index k, state at the step's start, state at its end) of a flight"""
+
+
+def _outgoing_free_drag(
+    fl: _Flight, s: _State, t_max: float, want_net: bool, watch_y: float = -math.inf
+) -> tuple[tuple[float, _State, int] | None, tuple[float, _Contact] | None, _Mark | None]:
+    """_outgoing_free without spin, with _Flight._rk4_drag's arithmetic inlined in the loop.
+
+    The same operations in the same order as a call of fl.rk4 per step (bit for bit), without the call
+    and the tuples per step: the shooting's flights are a third of a hit attempt. Events (the net
+    plane, the descent to z = r) are handled by the same code as _outgoing_free, from the same states.
+    Third item: the first step that crosses the plane y = watch_y upward (goal_solver's table-end check
+    reads it instead of flying the same steps again), or None.
+    """
+    h = fl.h
+    r = fl.r
+    floor = fl.params.floor_z + r
+    rk4 = fl.rk4
+    sqrt = math.sqrt
+    kd, g = fl.kd, fl.g
+    hh = 0.5 * h
+    h6 = h / 6.0
+    px, py, pz, vx, vy, vz = s
+    net = None
+    land = None
+    mark = None
+    elapsed = 0.0
+    for k in range(math.ceil(t_max / h)):
+        c = -kd * sqrt(vx * vx + vy * vy + vz * vz)
+        a1x, a1y, a1z = c * vx, c * vy, c * vz - g
+        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
+        c = -kd * sqrt(v2x * v2x + v2y * v2y + v2z * v2z)
+        a2x, a2y, a2z = c * v2x, c * v2y, c * v2z - g
+        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
+        c = -kd * sqrt(v3x * v3x + v3y * v3y + v3z * v3z)
+        a3x, a3y, a3z = c * v3x, c * v3y, c * v3z - g
+        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
+        c = -kd * sqrt(v4x * v4x + v4y * v4y + v4z * v4z)
+        a4x, a4y, a4z = c * v4x, c * v4y, c * v4z - g
+        qx = px + h6 * (vx + 2.0 * (v2x + v3x) + v4x)
+        qy = py + h6 * (vy + 2.0 * (v2y + v3y) + v4y)
+        qz = pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z)
+        ux = vx + h6 * (a1x + 2.0 * (a2x + a3x) + a4x)
+        uy = vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y)
+        uz = vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z)
+        if (net is None and py < 0.0 <= qy) or (land is None and pz >= r > qz):  # an event in this step
+            s, s1 = (px, py, pz, vx, vy, vz), (qx, qy, qz, ux, uy, uz)
+            if net is None and py < 0.0 <= qy:
+                tau = fl.plane_time(s, s1, h, 1, 0.0, with_contact=False)
+                net = (elapsed + tau, rk4(s, tau) if tau > 0.0 else s, 0)
+            if land is None and pz >= r > qz:
+                tau = fl.plane_time(s, s1, h, 2, r, with_contact=False)
+                sc = rk4(s, tau)
+                land = (elapsed + tau, _Contact(tau, sc, fl.bounce(sc)))
+        if py < watch_y <= qy and mark is None:
+            mark = (k, (px, py, pz, vx, vy, vz), (qx, qy, qz, ux, uy, uz))
+        px, py, pz, vx, vy, vz = qx, qy, qz, ux, uy, uz
+        elapsed += h
+        if land is not None and (net is not None or not want_net):
+            break
+        if qz < floor:
+            break
+    return net, land, mark
 
 
 def _net_crossing(net: tuple[float, _State, int], t: float, params: BallModelParams) -> NetCrossing:

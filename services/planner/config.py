@@ -66,8 +66,11 @@ class PlannerConfig:
     # -- goal (paper 3.2) --------------------------------------------------------------------------
     racket_contact_offset: float = 0.027  # [m] racket centre behind the ball centre at contact: r_ball + face
     max_goal_tries: int = 3  # rounds over the planes (a fresh goal target each) for a first plan
-    max_attempts_per_update: int = 1  # hit-plan attempts (goal + IK + checks, ~3 ms each) per observation
+    max_attempts_per_update: int = 1  # hit-plan attempts (goal + IK + checks, ~2.5 ms each) per observation
     zero_tilt_rate: bool = True  # ask zero angular velocity of the normal at the hit
+    #: [m] a first-plan attempt whose racket target is within this of the last IK solution's starts the IK
+    #: there (the next attempt of the same ball: about 13 Gauss-Newton iterations instead of 21; 0: off)
+    ik_warm_radius: float = 0.05
     #: [rad] the driver follows a sent trajectory when its desired posture is within this of it (the driver's
     #: own splice tolerance, wam_driver.splice_q_tol_rad)
     follow_tol_rad: float = 1e-3
@@ -86,7 +89,8 @@ class PlannerConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"planner.{name} must be > 0, got {value!r}")
-        for name in ("latency_ns", "min_lead_ns", "future_tolerance_ns", "incoming_speed", "racket_contact_offset"):
+        for name in ("latency_ns", "min_lead_ns", "future_tolerance_ns", "incoming_speed", "racket_contact_offset",
+                     "ik_warm_radius"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"planner.{name} must be >= 0, got {value!r}")
@@ -95,7 +99,8 @@ class PlannerConfig:
                      latency_ns=Range(le=1_000_000_000), min_lead_ns=Range(le=1_000_000_000),
                      future_tolerance_ns=Range(le=10_000_000_000), finish_s=Range(le=10.0),
                      posture_speed=Range(le=10.0), min_move_s=Range(le=10.0), max_goal_tries=Range(le=100),
-                     max_attempts_per_update=Range(le=100), incoming_speed=Range(le=40.0))
+                     max_attempts_per_update=Range(le=100), incoming_speed=Range(le=40.0),
+                     ik_warm_radius=Range(le=1.0))
         planes = [("y_vhp", self.y_vhp)]
         planes += [(f"y_vhp_alternatives[{i}]", y) for i, y in enumerate(self.y_vhp_alternatives)]
         for name, value in planes:

@@ -121,6 +121,7 @@ class PlannerCore:
         self.ik = IKSolver(arm, config.ik)
         self.trajectories = TrajectoryPlanner(arm, config.checks, config.posture_speed, config.min_move_s)
         self._shooting = goal_solver.ShootingMemory()  # the goal solver's warm start (its last converged shot)
+        self._ik_last: tuple[np.ndarray, np.ndarray] | None = None  # (racket target [m], q [rad]) of the last IK
         self.counters = PlannerCounters()
         self._traj: JointTrajectory | None = None  # last trajectory sent (the one new plans splice onto)
         self._sent: deque[JointTrajectory] = deque(maxlen=8)  # recent trajectories, oldest first
@@ -397,9 +398,15 @@ class PlannerCore:
             return HitAttempt(False, "goal: the return would not clear the net / land on the table", vhp, target, goal)
         n = goal.n_W
         p_racket = vhp.p_WB - cfg.racket_contact_offset * n
+        last = self._ik_last
+        if q_warm is None and last is not None and float(np.linalg.norm(p_racket - last[0])) <= cfg.ik_warm_radius:
+            # the next attempt at (nearly) the same hitting point, e.g. another goal target for the same ball: the
+            # last posture is a few iterations from this one (if it does not reach, the IK's own seeds follow)
+            q_warm = last[1]
         ik = self.ik.solve(p_racket, n, q_warm)
         if not ik.success:
             return HitAttempt(False, f"IK: {ik.reason}", vhp, target, goal, ik)
+        self._ik_last = (p_racket, ik.q)
         hv = hit_joint_velocity(self.ik, ik.q, goal.v_racket_W, n if cfg.zero_tilt_rate else None,
                                 self.trajectories.qd_lim)
         if not hv.ok:

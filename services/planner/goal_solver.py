@@ -191,8 +191,9 @@ class ShootingMemory:
     J: np.ndarray | None = None  # d miss / d u (3x3) [-]
 
 
-_Flown = tuple[np.ndarray, np.ndarray, float, float, tuple | None, tuple | None]
-"""(O_W [m/s], miss (z_net - z_n, x - x_b, y - y_b) [m], t_net [s], t_land [s], raw net, raw land)"""
+_Flown = tuple[np.ndarray, np.ndarray, float, float, tuple | None, tuple | None, tuple | None]
+"""(O_W [m/s], miss (z_net - z_n, x - x_b, y - y_b) [m], t_net [s], t_land [s], raw net, raw land,
+the step that crosses the robot's table end y = -half_length (ball_model._outgoing_free_drag) or None)"""
 
 
 def _shot_residual(
@@ -253,8 +254,9 @@ def _shoot(
     config: GoalSolverConfig,
     spin_W: ArrayLike | None,
     memory: ShootingMemory | None = None,
-) -> tuple[ShootingResult, tuple | None, tuple | None]:
-    """shoot_outgoing_velocity, plus the raw table-free flight (net, land) of the answer at the model's dt.
+) -> tuple[ShootingResult, tuple | None, tuple | None, tuple | None]:
+    """shoot_outgoing_velocity, plus the raw table-free flight (net, land) of the answer at the model's dt
+    and that flight's step across the robot's table end (or None).
 
     With memory, the iterations start from its aim-off and secant matrix (else from u = target, J = I,
     which is also the fallback when that start does not converge), and a converged shot is stored there.
@@ -271,18 +273,22 @@ def _shoot(
                 O_W, _ = dragfree_outgoing_velocity(p, u[1], u[2], u[0], g=params.g, z_t=params.ball_radius)
             except InfeasibleGoalError:
                 return None
-            net, land = ball_model._outgoing(fl, (*s0, float(O_W[0]), float(O_W[1]), float(O_W[2])), config.t_max)
+            s = (*s0, float(O_W[0]), float(O_W[1]), float(O_W[2]))
+            if fl.mag:
+                (net, land), end = ball_model._outgoing(fl, s, config.t_max), None
+            else:  # the same flight, watching the table end for _clears_table_end
+                net, land, end = ball_model._outgoing_free_drag(fl, s, config.t_max, True, -params.half_length)
             if net is None or land is None:
                 return None
             z_net = net[1][2]
             c = land[1].s_in
             res = np.array([z_net - target.z_n, c[0] - target.x_b, c[1] - target.y_b])
-            return O_W, res, net[0], land[0], net, land
+            return O_W, res, net[0], land[0], net, land, end
         return fly
 
     fly = flyer(params)
     nan = np.full(3, np.nan)
-    failed = ShootingResult(nan, nan, 0, False, math.nan, math.nan), None, None
+    failed = ShootingResult(nan, nan, 0, False, math.nan, math.nan), None, None, None
     u, J, it = goal.copy(), np.eye(3), 0
     starts = [(goal.copy(), np.eye(3))]
     if memory is not None and memory.offset is not None and memory.J is not None:
@@ -307,11 +313,11 @@ def _shoot(
     if first is None:
         return failed
     u, J, last, it_x = _broyden(fly, u, J, first, config.tol, config.max_iter)
-    O_W, res, t_net, t_land, net, land = last
+    O_W, res, t_net, t_land, net, land, end = last
     converged = bool(np.max(np.abs(res)) <= config.tol)
     if converged and memory is not None:
         memory.offset, memory.J = u - goal, J
-    return ShootingResult(O_W, res, it + it_x, converged, t_net, t_land), net, land
+    return ShootingResult(O_W, res, it + it_x, converged, t_net, t_land), net, land, end
 
 
 def shoot_outgoing_velocity(
@@ -338,17 +344,23 @@ def shoot_outgoing_velocity(
     return _shoot(p_e, target, params, config, spin_W)[0]
 
 
-def _table_flight(p: np.ndarray, net: tuple | None, land: tuple | None,
-                  params: BallModelParams) -> tuple[tuple | None, tuple | None] | None:
+def _table_flight(p: np.ndarray, net: tuple | None, land: tuple | None, params: BallModelParams,
+                  spin: bool) -> tuple[tuple | None, tuple | None] | None:
     """The flight with the table (net, first contact) from the table-free one, when the two are the same.
 
-    They are step for step until the centre first descends to z = r: if the ball starts above that,
-    crosses the net plane in an earlier step (above z = r) and that descent is over the table, it is
-    the first table contact and the flight with the table has the same net crossing and contact.
-    None otherwise (then the caller flies with the table).
+    They are step for step until the centre first descends to z = r: if the ball crosses the net plane
+    in an earlier step (above z = r) and that descent is over the table, it is the first table contact
+    and the flight with the table has the same net crossing and contact. None otherwise (then the caller
+    flies with the table).
+
+    This holds also for a start below z = r (hitting points below the table's height, behind its end):
+    a table contact other than that descent needs a step that starts just below z = r moving down over
+    the table (ball_model's penetration case), and a ball below z = r with v_z < 0 keeps v_z < 0 (drag
+    cannot turn it), so it would never rise to z = r and there would be no descent (land None) at all.
+    With spin (Magnus lift can turn v_z) a start below z = r is not taken.
     """
     r = params.ball_radius
-    if net is None or land is None or not p[2] >= r:
+    if net is None or land is None or (spin and not p[2] >= r):
         return None
     t_net, s_net, _ = net
     t_land, c = land
@@ -451,14 +463,25 @@ def _infeasible(
     )
 
 
-def _clears_table_end(p: np.ndarray, O_W: np.ndarray, params: BallModelParams, spin_W: ArrayLike | None) -> bool:
-    """Whether the outgoing ball is above the surface (z > r) where it crosses the robot's table end."""
+def _clears_table_end(p: np.ndarray, O_W: np.ndarray, params: BallModelParams, spin_W: ArrayLike | None,
+                      mark: tuple | None = None) -> bool:
+    """Whether the outgoing ball is above the surface (z > r) where it crosses the robot's table end.
+
+    mark: the step (k, s, s1) of the same flight (O_W from p, table-free, the model's step) that crosses the
+    end, if the shooting's last flight saw it: then that step is not flown again (the same numbers).
+    """
     y_end = -params.half_length
     if p[1] >= y_end:
         return True
     fl = ball_model._Flight(params, spin_W, table=False)
-    s = (float(p[0]), float(p[1]), float(p[2]), float(O_W[0]), float(O_W[1]), float(O_W[2]))
     h = fl.h
+    if mark is not None:
+        k, s, s1 = mark
+        if k >= math.ceil(2.0 / h):
+            return False
+        tau = fl.plane_time(s, s1, h, 1, y_end, with_contact=False)
+        return fl.rk4(s, tau)[2] > params.ball_radius
+    s = (float(p[0]), float(p[1]), float(p[2]), float(O_W[0]), float(O_W[1]), float(O_W[2]))
     for _ in range(math.ceil(2.0 / h)):
         s1 = fl.rk4(s, h)
         if s[1] < y_end <= s1[1]:
@@ -496,10 +519,10 @@ def solve_goal(
         )
     except InfeasibleGoalError as e:
         return _infeasible(p, Iv, target, e.reason, e.detail)
-    raw = None
+    raw = end = None
     if config.drag_correction:
-        shot, net_free, land_free = _shoot(p, target, params, config, spin_W, memory)
-        raw = _table_flight(p, net_free, land_free, params)
+        shot, net_free, land_free, end = _shoot(p, target, params, config, spin_W, memory)
+        raw = _table_flight(p, net_free, land_free, params, ball_model._Flight(params, spin_W).mag)
         if not shot.converged:
             detail = f"residual {shot.residual} m after {shot.iterations} iterations"
             return _infeasible(p, Iv, target, Infeasible.NO_CONVERGENCE, detail, O_df, t_b)
@@ -538,5 +561,5 @@ def solve_goal(
         converged=True,
         clears_net=bool(net is not None and net.clears_net and net.n_bounces == 0),
         lands_on_table=bool(bounce is not None and bounce.on_opponent_court),
-        clears_table_end=_clears_table_end(p, O_W, params, spin_W),
+        clears_table_end=_clears_table_end(p, O_W, params, spin_W, end),
     )

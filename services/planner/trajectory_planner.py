@@ -260,11 +260,14 @@ class TrajectoryPlanner:
         # the same numbers as per segment, without the per-call overhead)
         c = self.checks
         grids = [sample_times_s(0.0, seg.duration_s, c.torque_dt_s) for seg in segments]
-        states = [eval_quintic(seg.coeffs, ts[:, None]) for seg, ts in zip(segments, grids, strict=True)]
-        Q, QD, QDD = (np.concatenate([st[k] for st in states]) for k in range(3))
+        sizes = [ts.size for ts in grids]
+        # every grid row with its segment's coefficients (6, rows, 7): one Horner pass for all segments, the
+        # same element-wise operations as per segment
+        rows_coeffs = np.repeat(np.stack([seg.coeffs for seg in segments], axis=1), sizes, axis=1)
+        Q, QD, QDD = eval_quintic(rows_coeffs, np.concatenate(grids)[:, None])
         tau_all = feedforward_torque(self.arm, Q, QD, QDD, self._pool)
         p_all = self._racket(Q) if c.check_table and self.table_in_reach else None
-        bounds = np.cumsum([0] + [ts.size for ts in grids])
+        bounds = np.cumsum([0, *sizes])
         peak_v = 0.0
         peak_tau = 0.0
         first: LimitViolation | None = None

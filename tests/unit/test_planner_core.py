@@ -201,6 +201,8 @@ def test_config_from_toml_accepts_known_keys_and_converts():
     ({"goal": {"y_b_range": [-1.0, 0.5]}}, "planner.goal"),
     ({"checks": {"torque_factor": 1.5}}, "planner.checks"),
     ({"y_vhp_alternatives": [-2.0, 0.0]}, "planner.y_vhp_alternatives[1]"),
+    ({"ik_warm_radius": -0.01}, "planner.ik_warm_radius"),
+    ({"ik_warm_radius": 2.0}, "planner.ik_warm_radius"),
 ])
 def test_config_from_toml_refuses_unknown_keys_and_bad_values(table, key):
     with pytest.raises(ValueError, match=key.replace("[", r"\[").replace("]", r"\]")):

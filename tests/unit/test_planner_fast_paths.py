@@ -157,3 +157,125 @@ def test_the_out_of_reach_table_is_not_sampled_and_the_plans_are_the_same():
         b = slow.hitting(0, start, q_hit, qd_hit, 380_000_000, q_hit + 0.1 * qd_hit, 0.3)
         assert (a.ok, a.reason, a.peak_torque_ratio, a.peak_velocity_ratio) == \
                (b.ok, b.reason, b.peak_torque_ratio, b.peak_velocity_ratio)
+
+
+# -- second round (issue 14, item 2) ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dt", [P.dt, 0.02])
+def test_inlined_free_flight_is_the_per_step_flight_bit_for_bit(dt):
+    """_outgoing_free_drag (RK4 inlined in the loop) flies the same steps and events as a call of fl.rk4 per
+    step (the generic loop, forced here), and its table-end mark is that flight's step across y = -1.37."""
+    params = bm.BallModelParams(dt=dt)
+    rng = np.random.default_rng(8)
+    events = 0
+    for _ in range(300):
+        s = (rng.uniform(-0.8, 0.8), rng.uniform(-2.3, -1.2), rng.uniform(-0.3, 0.4),
+             rng.uniform(-2, 2), rng.uniform(3, 9), rng.uniform(-1, 4))
+        for want_net in (True, False):
+            fast = bm._Flight(params, None, table=False)
+            generic = bm._Flight(params, None, table=False)
+            generic.mag = True  # the generic loop (rk4 is still the drag-only step: no spin)
+            net, land, mark = bm._outgoing_free_drag(fast, s, 3.0, want_net, -params.half_length)
+            assert repr((net, land)) == repr(bm._outgoing_free(generic, s, 3.0, want_net))
+            events += land is not None
+            if mark is not None:  # the step k from s_k to s_k+1 that crosses the end, as a fresh flight has it
+                k, s0, s1 = mark
+                x = s
+                for _ in range(k):
+                    x = fast.rk4(x, fast.h)
+                assert x == s0 and fast.rk4(x, fast.h) == s1 and s0[1] < -params.half_length <= s1[1]
+    assert events > 300
+
+
+def test_the_table_end_check_from_the_shootings_flight_is_a_fresh_one():
+    """solve_goal's clears_table_end, read from the shooting's last flight, equals flying O_W again."""
+    seen = 0
+    for p_e, I_W, target in _cases(120, 6):
+        goal = gs.solve_goal(p_e, I_W, target, P)
+        if goal.feasible:
+            seen += 1
+            assert goal.clears_table_end == gs._clears_table_end(p_e, goal.O_W, P, None)
+    assert seen > 60
+
+
+def test_the_goals_flight_with_the_table_is_a_fresh_one_from_low_hitting_points():
+    """Hitting points below the table's height (behind its end) also reuse the shooting's flight: the same
+    numbers as find_net_crossing and find_bounce."""
+    rng = np.random.default_rng(9)
+    low = 0
+    for i in range(150):
+        p_e = np.array([rng.uniform(-0.5, 0.6), rng.uniform(-2.0, -1.7), rng.uniform(-0.35, 0.03)])
+        I_W = np.array([rng.uniform(-1, 1), rng.uniform(-6, -3), rng.uniform(-1, 3)])
+        target = CFG.goal.sample(rng) if i % 5 else gs.GoalTarget(rng.uniform(-0.9, 0.9), rng.uniform(0.05, 1.6),
+                                                                   rng.uniform(0.1, 0.6))
+        goal = gs.solve_goal(p_e, I_W, target, P)
+        if not goal.feasible:
+            continue
+        low += p_e[2] < P.ball_radius
+        net = bm.find_net_crossing(p_e, goal.O_W, 0.0, P, gs.GoalSolverConfig().t_max)
+        bounce = bm.find_bounce(p_e, goal.O_W, 0.0, P, gs.GoalSolverConfig().t_max)
+        assert goal.clears_net == bool(net is not None and net.clears_net and net.n_bounces == 0)
+        assert goal.lands_on_table == bool(bounce is not None and bounce.on_opponent_court)
+        assert (goal.t_net == net.t) if net is not None else math.isnan(goal.t_net)
+        assert (goal.t_bounce == bounce.t) if bounce is not None else math.isnan(goal.t_bounce)
+        if net is not None and bounce is not None:
+            expected = [net.p_WB[2] - target.z_n, bounce.p_WB[0] - target.x_b, bounce.p_WB[1] - target.y_b]
+            assert np.array_equal(goal.residual, np.array(expected))
+    assert low > 100
+
+
+def test_one_grid_pass_for_all_segments_gives_the_per_segment_numbers():
+    """check() evaluates the grids of all segments in one Horner pass: the same states as per segment."""
+    from interfaces.trajectory import eval_quintic, quintic_segment, sample_times_s
+
+    rng = np.random.default_rng(10)
+    for _ in range(30):
+        segs = [quintic_segment(0, float(rng.uniform(0.05, 0.6)), *rng.normal(size=(6, 7))) for _ in range(2)]
+        grids = [sample_times_s(0.0, s.duration_s, 0.002) for s in segs]
+        rows = np.repeat(np.stack([s.coeffs for s in segs], axis=1), [g.size for g in grids], axis=1)
+        together = eval_quintic(rows, np.concatenate(grids)[:, None])
+        apart = [eval_quintic(s.coeffs, g[:, None]) for s, g in zip(segs, grids, strict=True)]
+        for k in range(3):
+            assert np.array_equal(together[k], np.concatenate([a[k] for a in apart]))
+
+
+def test_a_near_hitting_point_starts_the_ik_from_the_last_posture():
+    """The next attempt at (nearly) the same hitting point is warm-started from the last IK solution: fewer
+    iterations, a posture as comfortable (to 1e-4 rad), and ik_warm_radius = 0 turns it off."""
+    from dataclasses import replace
+
+    from services.arm_model import load_arm_model
+    from services.planner.core import PlannerCore
+    from services.planner.fsm import VirtualHittingPoint
+    from services.planner.trajectory_planner import JointState
+
+    arm = load_arm_model()
+    start = JointState.at_rest(CFG.q_preparation)
+    rng = np.random.default_rng(0)
+    p_launch = np.array([0.0, 1.62, 0.10])
+    results = {}
+    for radius in (0.05, 0.0):
+        core = PlannerCore(replace(CFG, ik_warm_radius=radius), arm, np.random.default_rng(1))
+        rng = np.random.default_rng(12)
+        out = []
+        while len(out) < 24:
+            v0 = np.array([rng.uniform(0.3, 1.6), rng.uniform(-7.8, -6.4), rng.uniform(1.7, 2.6)])
+            c = bm.predict_plane_crossing(p_launch, v0, 0.0, CFG.y_vhp)
+            if c is None:
+                continue
+            vhp = VirtualHittingPoint(CFG.y_vhp, c.p_WB, c.v_WB, round(0.38e9))
+            for _ in range(3):
+                a = core.attempt_hit(0, start, vhp, CFG.goal.sample(rng))
+                if a.ik is not None:
+                    out.append(a.ik)
+        results[radius] = out
+    warm, cold = results[0.05], results[0.0]
+    assert all(r.seed != "warm" for r in cold)
+    assert sum(r.seed == "warm" for r in warm) >= 8
+    both = [(w, c) for w, c in zip(warm, cold, strict=True) if w.success and c.success]
+    assert len(both) >= 15
+    assert np.mean([w.iterations for w, _ in both]) < np.mean([c.iterations for _, c in both])
+    assert all(w.comfort_distance <= c.comfort_distance + 1e-4 for w, c in both)
+    with pytest.raises(ValueError, match="ik_warm_radius"):
+        PlannerConfig(ik_warm_radius=-0.1)

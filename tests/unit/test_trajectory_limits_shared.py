@@ -73,3 +73,29 @@ def test_extrema_of_a_non_finite_polynomial_do_not_raise():
     lo, t_lo, hi, t_hi = polynomial_extrema(c, 0.0, 2.0)
     assert np.isnan(lo[0]) and np.isnan(hi[0])
     assert (lo[1], t_lo[1], hi[1], t_hi[1]) == (0.0, 0.0, 2.0, 2.0)
+
+
+def test_quintic_extrema_in_one_pass_are_those_of_position_and_velocity():
+    """quintic_extrema solves q and qd side by side (qd as a quintic with a zero top coefficient): the same
+    numbers, bit for bit, as polynomial_extrema of each, also for lower degrees and non-finite columns."""
+    from interfaces.trajectory import polynomial_derivative, quintic_extrema
+
+    rng = np.random.default_rng(4)
+    for k in range(400):
+        n = int(rng.integers(1, 22))
+        c = rng.normal(size=(6, n)) * rng.choice([1e-12, 1e-3, 1.0, 1e3], size=(6, 1))
+        if k % 5 == 0:
+            c[5] = 0.0  # quartics (a follow-through segment)
+        if k % 7 == 0:
+            c[4:] = 0.0
+        if k % 11 == 0:
+            c[:, 0] = 0.0
+        if k % 13 == 0:
+            c[2, -1] = np.nan
+        T = rng.uniform(0.001, 2.0, n) if k % 2 else float(rng.uniform(0.001, 2.0))
+        t0 = (0.0, float(rng.uniform(0.0, 0.001)), rng.uniform(0.0, 0.5, n) * T)[k % 3]  # per column: the driver's
+        q_ext, qd_ext = quintic_extrema(c, t0, T)
+        for got, want in ((q_ext, polynomial_extrema(c, t0, T)),
+                          (qd_ext, polynomial_extrema(polynomial_derivative(c), t0, T))):
+            for a, b in zip(got, want, strict=True):
+                assert np.array_equal(a, b, equal_nan=True)
