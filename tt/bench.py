@@ -68,6 +68,30 @@ def _ephemeral_ports() -> range:
     return range(low, high + 1)
 
 
+def _port_lock_dir() -> Path:
+    """The shared lock folder, writable by every user like /tmp itself (mode 1777), so that benches of two
+    users stay apart too; if another user made it without that mode, a folder of this user's own."""
+    try:
+        PORT_LOCK_DIR.mkdir(mode=0o1777, parents=True)
+        PORT_LOCK_DIR.chmod(0o1777)  # mkdir's mode is cut by the umask
+    except FileExistsError:
+        pass
+    if os.access(PORT_LOCK_DIR, os.W_OK | os.X_OK):
+        return PORT_LOCK_DIR
+    own = PORT_LOCK_DIR.with_name(f"{PORT_LOCK_DIR.name}-{os.getuid()}")
+    own.mkdir(exist_ok=True)
+    return own
+
+
+def _open_lock(path: Path) -> int | None:
+    """A descriptor to flock (read-only is enough, so another user's lock file opens too), or None when the
+    file cannot be opened at all: then the port counts as taken."""
+    try:
+        return os.open(path, os.O_RDONLY | os.O_CREAT, 0o666)
+    except PermissionError:
+        return None
+
+
 def _bindable(port: int) -> bool:
     with socket.socket() as s:
         try:
@@ -85,25 +109,27 @@ def reserved_port() -> Iterator[int]:
     port-0 listener) can take it in between; two stacks would then share a router and hear each other.
     Here the port comes from outside the ephemeral range, and an exclusive flock on a file per port, held
     until the stack has stopped, keeps concurrent benches apart (the kernel drops it if the process dies)."""
-    PORT_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    lock_dir = _port_lock_dir()
     ephemeral = _ephemeral_ports()
     candidates = [p for p in BENCH_PORTS if p not in ephemeral] or [free_port()]
     rng = random.Random()  # OS entropy: which port is no part of the run's seeded draws
     for _ in range(200):
         port = rng.choice(candidates)
-        lock = open(PORT_LOCK_DIR / f"{port}.lock", "w")  # noqa: SIM115 (held across the yield)
+        lock = _open_lock(lock_dir / f"{port}.lock")  # held across the yield
+        if lock is None:
+            continue
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            lock.close()
+            os.close(lock)
             continue
         if not _bindable(port):
-            lock.close()
+            os.close(lock)
             continue
         try:
             yield port
         finally:
-            lock.close()
+            os.close(lock)
         return
     raise RuntimeError(f"no free loopback port for the bench's router in {BENCH_PORTS}")
 

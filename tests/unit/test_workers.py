@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 
 import numpy as np
 import pytest
@@ -83,3 +84,22 @@ def test_two_benches_never_get_the_same_router_port():
         ports = [held.enter_context(reserved_port()) for _ in range(20)]
     assert len(set(ports)) == 20
     assert not any(p in _ephemeral_ports() for p in ports)  # where the peers' port-0 listeners are
+
+
+def test_port_locks_work_for_every_user(tmp_path, monkeypatch):
+    """The lock folder is shared by all users (mode 1777, like /tmp), and a lock file another user left, which
+    this user may only read, still locks: a second user's bench must not fail on the first one's files."""
+    import stat
+
+    import tt.bench as bench
+
+    monkeypatch.setattr(bench, "PORT_LOCK_DIR", tmp_path / "ports")
+    with reserved_port() as port:
+        assert stat.S_IMODE((tmp_path / "ports").stat().st_mode) == 0o1777
+        lock = tmp_path / "ports" / f"{port}.lock"
+        lock.chmod(0o444)  # as if another user's
+    fd = bench._open_lock(lock)
+    assert fd is not None
+    os.close(fd)
+    with contextlib.ExitStack() as held:  # the read-only file is no obstacle to taking ports
+        assert len({held.enter_context(reserved_port()) for _ in range(5)}) == 5
