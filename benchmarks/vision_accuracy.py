@@ -21,7 +21,7 @@ the vision node would (tracking windows included). Reports, at the chosen resolu
 A PNG (error histogram, error vs distance, time per frame set) goes to --png. Usage:
 
     MUJOCO_GL=egl python benchmarks/vision_accuracy.py [--balls 50 --width 320 --height 240 --seed 1]
-        [--tessellation 16 8]
+        [--tessellation 16 8] [--plain-floor]
 """
 
 from __future__ import annotations
@@ -163,7 +163,8 @@ def hold(world: SimWorld, q: np.ndarray) -> np.ndarray:
 def run(args: argparse.Namespace) -> Stats:
     scene = scene_with_fovy(args.fovy) if args.fovy else DEFAULT_SCENE
     cams = CameraConfig(width=args.width, height=args.height,
-                        tessellation=tuple(args.tessellation) if args.tessellation else None)
+                        tessellation=tuple(args.tessellation) if args.tessellation else None,
+                        plain_floor=args.plain_floor)
     world = SimWorld(WorldConfig(scene_path=scene, control_period_ns=PHYSICS_STEP_NS, cameras=cams), args.seed)
     core = VisionCore({n: world.calibration(n) for n in cams.names}, VisionConfig(track=not args.no_track))
     vis = Visibility(world)
@@ -216,6 +217,7 @@ def report(args: argparse.Namespace, st: Stats) -> None:
     rows = [
         ("resolution", f"{args.width}x{args.height}{fovy}", ""),
         ("tessellation (slices, stacks)", str(tuple(args.tessellation)) if args.tessellation else "the scene's", ""),
+        ("floor", "plain (untextured)" if args.plain_floor else "the scene's checker", ""),
         ("balls served / frame sets", f"{args.balls} / {st.sets_total}", ""),
         ("sets with >= 2 cameras seeing the ball", f"{st.sets_two_seen}", ""),
         ("detection rate on those", f"{100 * rate:.2f} %", ">= 99 %"),
@@ -283,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tessellation", type=int, nargs=2, metavar=("SLICES", "STACKS"),
                    help="the cameras' tessellation of curved geoms (sim_bridge.camera_tessellation; default: "
                         "the scene's)")
+    p.add_argument("--plain-floor", action="store_true",
+                   help="the floor untextured in the cameras' pictures (sim_bridge.camera_plain_floor)")
     p.add_argument("--png", default="out/vision_accuracy.png", help="plot file; '' for none")
     args = p.parse_args(argv)
     args.png = Path(args.png) if args.png else None

@@ -26,6 +26,9 @@ class SimBridgeConfig:
     #: CameraConfig), for a cheaper render; absent: the scene's (MuJoCo's 28 / 16). Lockstep (and the in-process
     #: harness) always renders the scene's, so that its frames, and so its results, stay what they were.
     camera_tessellation: tuple[int, int] | None = None
+    #: Realtime: the floor untextured in the cameras' pictures (CameraConfig.plain_floor), a quarter less
+    #: render CPU; lockstep keeps the scene's checker, as with `camera_tessellation`.
+    camera_plain_floor: bool = False
     #: Mesa llvmpipe's rasteriser threads (LP_NUM_THREADS, set as the process starts, before any GL context);
     #: 0: the render thread rasterises itself. Helper threads cost more CPU than they save at camera sizes,
     #: and they run on the normal scheduler whatever the render thread's priority.
@@ -114,11 +117,14 @@ class SimBridgeConfig:
                            launcher=LauncherConfig(protocol=self.serve_protocol))
 
     def camera_config(self, mode: str) -> CameraConfig:
-        """The cameras as the node renders them in run mode `mode`: `camera_tessellation` in realtime only."""
+        """The cameras as the node renders them in run mode `mode`: `camera_tessellation` and
+        `camera_plain_floor` in realtime only."""
         cameras = self.world_config().cameras
-        if mode == "realtime" and self.camera_tessellation is not None:
-            return dataclasses.replace(cameras, tessellation=self.camera_tessellation)
-        return cameras
+        if mode != "realtime":
+            return cameras
+        if self.camera_tessellation is not None:
+            cameras = dataclasses.replace(cameras, tessellation=self.camera_tessellation)
+        return dataclasses.replace(cameras, plain_floor=self.camera_plain_floor)
 
     @classmethod
     def from_toml(cls, table: dict[str, Any]) -> SimBridgeConfig:

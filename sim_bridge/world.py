@@ -12,6 +12,7 @@ import copy
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 from xml.etree import ElementTree
 
 import mujoco
@@ -29,6 +30,8 @@ ARM_COLLISION_GEOMS = frozenset({"wam_upper_arm", "wam_forearm", "wam_wrist"})
 Q_COMFORT = (1.0, -0.2, -0.1, 1.8, -1.57, 0.1, 0.3)
 #: Where the ball waits between serves: on the floor far behind the launcher, outside every camera view.
 P_BALL_PARKED_W = (0.0, 5.5, -0.74)
+#: The floor's colour without its texture (CameraConfig.plain_floor): rendered, as bright as the checker's mean.
+PLAIN_FLOOR_RGB = (0.302, 0.302, 0.323)
 #: How long the ball stays in flight after the referee's decision before it is collected [ns].
 COLLECT_AFTER_NS = 300_000_000
 
@@ -45,6 +48,10 @@ class CameraConfig:
     #: (MuJoCo's vis.quality.numslices / numstacks); None: the scene's (MuJoCo's 28 / 16). Fewer triangles
     #: make a frame set cheaper to rasterise; benchmarks/vision_accuracy.py checks what vision loses.
     tessellation: tuple[int, int] | None = None
+    #: The floor in one flat shade (PLAIN_FLOOR_RGB, the checker's rendered mean) instead of its checker
+    #: texture, in the cameras' copy only: the software rasteriser's texture sampling was about a quarter of a
+    #: frame set's CPU; benchmarks/vision_accuracy.py checks what vision loses.
+    plain_floor: bool = False
 
 
 @dataclass(frozen=True)
@@ -82,39 +89,73 @@ class StepResult:
 def camera_model(model: mujoco.MjModel, cameras: CameraConfig) -> mujoco.MjModel:
     """A copy of `model` for rendering `cameras` only: its offscreen buffer is the cameras' size (the scene's
     1280x720 is for videos, and the software rasteriser clears the whole buffer for every image: same
-    pixels, less work) and its curved geoms have `cameras.tessellation`. `model` itself stays as it is."""
+    pixels, less work), its curved geoms have `cameras.tessellation` and, with `cameras.plain_floor`, the
+    floor is untextured. `model` itself stays as it is. (Before the GL context: MuJoCo takes the materials'
+    textures in when the context is made.)"""
     own = copy.copy(model)  # a deep copy (mj_copyModel): the world's model is never touched
     own.vis.global_.offwidth, own.vis.global_.offheight = cameras.width, cameras.height
     if cameras.tessellation is not None:
         own.vis.quality.numslices, own.vis.quality.numstacks = cameras.tessellation
+    if cameras.plain_floor:
+        floor_mat = own.geom_matid[own.geom("floor").id]
+        if floor_mat >= 0:
+            own.mat_texid[floor_mat] = -1
+            own.mat_rgba[floor_mat, :3] = PLAIN_FLOOR_RGB
     return own
 
 
 class CameraRenderer:
-    """Renders the vision cameras of a snapshot with its own model copy (`camera_model`) and MjData, so it
-    can run in its own thread."""
+    """Renders the vision cameras of a snapshot with its own model copy (`camera_model`), MjData and GL
+    context, so it can run in its own thread.
+
+    MuJoCo's GL calls as mujoco.Renderer makes them (the same pixels), without its per-image extras: the
+    pixels are read into one buffer kept for every image and flipped (GL's rows run bottom-up) in the
+    copy that makes the frame's bytes, not in a copy of their own; the cameras are looked up once."""
 
     def __init__(self, model: mujoco.MjModel, cameras: CameraConfig) -> None:
+        from mujoco import gl_context
+
         self.model = camera_model(model, cameras)
         self.cameras = cameras
         self.data = mujoco.MjData(self.model)
-        self._renderer = mujoco.Renderer(self.model, cameras.height, cameras.width)
+        self._gl: Any = gl_context.GLContext(cameras.width, cameras.height)
+        self._gl.make_current()
+        self._context = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
+        self._scene = mujoco.MjvScene(self.model, maxgeom=10000)
+        self._option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, cameras.width, cameras.height)
+        self._pixels = np.empty((cameras.height, cameras.width, 3), dtype=np.uint8)
+        self._cameras: list[tuple[str, mujoco.MjvCamera]] = []
+        for name in cameras.names:
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            cam.fixedcamid = self.model.camera(name).id
+            self._cameras.append((name, cam))
 
     def render(self, snapshot: FrameSnapshot) -> list[CameraFrame]:
         """One rgb8 CameraFrame per camera, as the bus carries it (`frame.image()` is a view of its pixels)."""
-        self.data.qpos[:] = snapshot.qpos
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
+        m, d = self.model, self.data
+        d.qpos[:] = snapshot.qpos
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        self._gl.make_current()
         frames = []
-        for name in self.cameras.names:
-            self._renderer.update_scene(self.data, camera=name)
-            image = self._renderer.render()
-            frames.append(CameraFrame(stamp_ns=snapshot.stamp_ns, camera=name, seq=snapshot.seq, width=image.shape[1],
-                                      height=image.shape[0], encoding="rgb8", data=image.tobytes()))
+        height, width = self._pixels.shape[:2]
+        for name, cam in self._cameras:
+            mujoco.mjv_updateScene(m, d, self._option, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+            mujoco.mjr_render(self._rect, self._scene, self._context)
+            mujoco.mjr_readPixels(self._pixels, None, self._rect, self._context)
+            frames.append(CameraFrame(stamp_ns=snapshot.stamp_ns, camera=name, seq=snapshot.seq, width=width,
+                                      height=height, encoding="rgb8", data=self._pixels[::-1].tobytes()))
         return frames
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._gl is not None:
+            with self._gl.as_current():
+                self._context.free()
+            self._gl.free()
+            self._gl = None
 
 
 class SceneFileError(ValueError):

@@ -37,6 +37,7 @@ mode = "realtime"
 camera_width = 160
 camera_height = 120
 camera_tessellation = [16, 8]
+camera_plain_floor = true
 render_threads = 0
 render_priority = 5
 wait_for = []

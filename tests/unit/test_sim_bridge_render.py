@@ -1,5 +1,5 @@
-"""sim_bridge's cameras: the renderer's own model copy (small offscreen buffer, chosen tessellation) and the
-render settings read from the deployment (rasteriser threads, the render thread's priority)."""
+"""sim_bridge's cameras: the renderer's own model copy (small offscreen buffer, chosen tessellation, plain floor)
+and the render settings read from the deployment (rasteriser threads, the render thread's priority)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
@@ -74,9 +75,13 @@ def test_render_settings_come_from_the_table_and_bad_ones_name_the_field():
     assert c.camera_config("realtime").width == c.camera_width
     assert (c.render_threads, c.render_priority) == (0, 10)
     assert SimBridgeConfig.from_toml({}).camera_config("realtime").tessellation is None
+    plain = SimBridgeConfig.from_toml({"camera_plain_floor": True})
+    assert plain.camera_config("realtime").plain_floor and not plain.camera_config("lockstep").plain_floor
+    assert not plain.world_config().cameras.plain_floor and not SimBridgeConfig().camera_config("realtime").plain_floor
     for table, field in (({"camera_tessellation": [2, 8]}, "sim_bridge.camera_tessellation"),
                          ({"render_priority": 100}, "sim_bridge.render_priority"),
-                         ({"render_threads": -1}, "sim_bridge.render_threads")):
+                         ({"render_threads": -1}, "sim_bridge.render_threads"),
+                         ({"camera_plain_floor": 1}, "sim_bridge.camera_plain_floor")):
         with pytest.raises(ValueError, match=field):
             SimBridgeConfig.from_toml(table)
 
@@ -97,3 +102,31 @@ def test_prepare_rendering_sets_mesas_threads_from_the_config():
     environ = {}
     prepare_rendering(SimBridgeConfig(render_threads=2), environ)
     assert environ == {"MUJOCO_GL": "egl", "LP_NUM_THREADS": "2"}
+
+
+def test_the_plain_floor_changes_only_the_floor_and_keeps_its_mean_shade(world):
+    """camera_plain_floor: the floor untextured in the cameras' copy only, as bright as the checker on average,
+    every other pixel as it was (the net is translucent: the floor shows through it)."""
+    cams = CameraConfig(width=160, height=120)
+    plain_cams = CameraConfig(width=160, height=120, plain_floor=True)
+    floor_mat = world.model.geom_matid[world.model.geom("floor").id]
+    assert camera_model(world.model, plain_cams).mat_texid[floor_mat].max() == -1
+    assert world.model.mat_texid[floor_mat].max() >= 0  # the world's model (videos, lockstep) keeps its checker
+    checker, plain = CameraRenderer(world.model, cams), CameraRenderer(world.model, plain_cams)
+    seg = mujoco.Renderer(camera_model(world.model, cams), 120, 160)
+    seg.enable_segmentation_rendering()
+    try:
+        for name in cams.names:
+            a = {f.camera: f.image().astype(float) for f in checker.render(_snapshot(world))}[name]
+            b = {f.camera: f.image().astype(float) for f in plain.render(_snapshot(world))}[name]
+            seg.update_scene(checker.data, camera=name)
+            ids = seg.render()[..., 0]
+            floor = ids == world.model.geom("floor").id
+            net = ids == world.model.geom("net").id
+            assert floor.mean() > 0.2, name  # the floor is a good part of the picture
+            assert abs(b[floor].mean() - a[floor].mean()) < 0.05 * a[floor].mean(), name
+            assert np.array_equal(a[~floor & ~net], b[~floor & ~net]), name
+    finally:
+        checker.close()
+        plain.close()
+        seg.close()
