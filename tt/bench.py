@@ -174,8 +174,13 @@ PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 10_000_000_000, 60_000_000_000
 class Collector:
     """Listens to the bus during a multi-process run and builds the per-ball records and timings."""
 
-    def __init__(self) -> None:
+    def __init__(self, realtime: bool = False) -> None:
         self.lock = threading.Lock()
+        #: realtime: no frame probe (two 230 KB frames at 60 Hz through the router and this listener cost the
+        #: machine more than the figure is worth); an observation's age from stamps stands in for that hop
+        self.realtime = realtime
+        self._clock: tuple[int, int] | None = None  # (newest ball truth stamp, its wall arrival) [ns]
+        self.observation_age_ms: list[float] = []
         self.records: dict[int, BallRecord] = {}
         self.decided: list[int] = []
         self.arrivals: dict[str, dict[int, int]] = defaultdict(dict)  # what -> seq -> wall arrival [ns]
@@ -234,7 +239,9 @@ class Collector:
                 fn(msg, now)
         return self.drops.handler(use)
 
-    def _on_truth(self, m, _now):
+    def _on_truth(self, m, now):
+        if m.stamp_ns > self.sim_ns:
+            self._clock = (m.stamp_ns, now)
         self.sim_ns = max(self.sim_ns, m.stamp_ns)
         if self.sim0_ns is None:
             self.sim0_ns = m.stamp_ns
@@ -281,6 +288,8 @@ class Collector:
     def _on_observation(self, m, now):
         if self.probing:
             self.arrivals["observation"][m.seq] = now
+            if self.realtime and self._clock is not None:  # sim time now (the newest tick's) minus the capture
+                self.observation_age_ms.append((self._clock[0] + now - self._clock[1] - m.stamp_ns) / 1e6)
         rec = self.records.get(self._ball_in_play)
         if rec is not None and not rec.outcome:
             rec.observations.append((m.stamp_ns, None if m.p_WB is None else list(m.p_WB)))
@@ -303,6 +312,8 @@ class Collector:
             d = [(self.arrivals[b][s] - t) / 1e6 for s, t in self.arrivals[a].items() if s in self.arrivals[b]]
             if d:
                 out[name] = d
+        if self.observation_age_ms:
+            out["frame capture -> observation here (sim time)"] = list(self.observation_age_ms)
         return out
 
     def hop_latencies_ms(self) -> dict[str, dict[str, float]]:
@@ -366,7 +377,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
     budget_s = sim_budget_s(sim, args.balls)
     serves_in_file = len(load_serve_file(args.serves)) if args.serves else None
     stack = Stack(args.config, extra, log_file=out / "stack.log", credentials=credentials)
-    collector = Collector()
+    collector = Collector(realtime=args.mode == "realtime")
     with _live_lock:
         _live_stacks.add(stack)
     stack.start(graph.ROUTER, "tt.router")
@@ -375,7 +386,11 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
         deadline = time.monotonic() + 60
         while session is None:
             try:
-                session = open_session(BusConfig(connect=(endpoint,), auth="none" if credentials is None else "tls",
+                # a peer, like the services: what it listens to comes straight from each publisher, not a
+                # second time through the router (the router forwarded 6 % of a core of it as a client's)
+                session = open_session(BusConfig(mode="peer", connect=(endpoint,), listen=(f"{endpoint.split('/')[0]}/"
+                                                                                             "127.0.0.1:0",),
+                                                 auth="none" if credentials is None else "tls",
                                                  credentials=str(credentials or "")), graph.OPERATOR.name)
             except ConnectionError:
                 if time.monotonic() > deadline:
@@ -393,7 +408,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
             if dead:
                 raise RuntimeError(f"{dead[0]} exited with code {dead[1]} (log: {out / 'stack.log'})")
             _check_bounds(collector, sim0, started, budget_s)
-            if frame_probe is None and sim0 is not None and collector.probing:
+            if frame_probe is None and sim0 is not None and collector.probing and not collector.realtime:
                 frame_probe = collector.attach_frame_probe(session)
                 probes.append(frame_probe)
             with collector.lock:
