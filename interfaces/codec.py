@@ -10,6 +10,7 @@ Arrays are nested lists of float64 (row-major), images are msgpack bin, optional
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import re
@@ -33,6 +34,7 @@ _GOOD_NAMES_KEPT = 4096
 #: The element types that an array field accepts from the wire without a per-element check (bool is not one).
 _PLAIN_NUMBERS = frozenset((float, int))
 _FLOATS = frozenset((float,))
+_F64 = np.dtype(np.float64)
 
 _WIRE_NAMES = {dict: "map", list: "list", tuple: "list", str: "str", bytes: "bytes", int: "int",
                float: "float", bool: "bool", type(None): "nil"}
@@ -443,3 +445,111 @@ def _decode_as(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         return cls.from_wire(raw)
     except FieldError as e:
         raise DecodeError(f"{name}.{e.path}: {e.what}") from None
+
+
+class FlatCodec:
+    """Encode and decode one flat message type (int, bool and 1-D array fields, no rules across fields) with
+    the least Python work per message, for the driver's 500 Hz traffic (ArmState in, JointTorque and WamState
+    out): in the common case no Message object, no numpy array, no per-field dispatch and one msgpack call.
+
+    The contract stays that of `encode` and `decode_as`: `pack` gives exactly the bytes of
+    `encode(cls(...))` and refuses what the construction refuses (with its FieldError), `unpack` accepts
+    exactly what `decode_as(cls, ...)` accepts, with its DecodeError. Anything off the common path (an int
+    array, a numpy scalar, a NaN, a missing field, bad msgpack) goes through those functions themselves, so
+    the checks and the errors are theirs (tests/unit/test_codec_flat.py compares both ways).
+    """
+
+    def __init__(self, cls: type[Message]) -> None:
+        if cls._check is not Struct._check:
+            raise TypeError(f"{cls.__name__}: FlatCodec is for messages without rules across fields")
+        for f in cls.FIELDS:
+            if f.kind not in ("int", "bool") and not (f.kind == "array" and len(f.shape) == 1):
+                raise TypeError(f"{cls.__name__}.{f.name}: FlatCodec takes int, bool and 1-D array fields only")
+            if f.optional:
+                raise TypeError(f"{cls.__name__}.{f.name}: FlatCodec takes required fields only")
+        self.cls = cls
+        self.names = tuple(f.name for f in cls.FIELDS)
+        #: the values of a message, arrays as lists of float [their units], in field order
+        self.Values: type[tuple] = collections.namedtuple(f"{cls.__name__}Values", self.names)  # type: ignore[misc]
+        self._n = len(self.names)
+        self._wire_names = ("v", "type", *self.names)  # encode's order
+        self._wire_keys = frozenset(self._wire_names)
+        fields = list(enumerate(cls.FIELDS))
+        #: (index, name, lo, hi) of the int fields, (index, name) of the bools, (index, name, shape, n) of the arrays
+        self._ints = tuple((i, f.name, 0 if f.lo is None else f.lo, INT64_MAX if f.hi is None else f.hi)
+                           for i, f in fields if f.kind == "int")
+        self._bools = tuple((i, f.name) for i, f in fields if f.kind == "bool")
+        self._arrays = tuple((i, f.name, f.shape, f.shape[0]) for i, f in fields if f.kind == "array")
+
+    def pack(self, *values: Any) -> bytes:
+        """The payload of the message with these field values (in field order; arrays as float64 arrays or
+        lists of float): `encode(cls(*values))`, byte for byte."""
+        if len(values) != self._n:
+            return self._slow_pack(values)
+        for i, _, lo, hi in self._ints:
+            value = values[i]
+            if type(value) is not int or not lo <= value <= hi:
+                return self._slow_pack(values)
+        for i, _ in self._bools:
+            if type(values[i]) is not bool:
+                return self._slow_pack(values)
+        wire = [self.cls.VERSION, self.cls.TYPE, *values]
+        total = 0.0
+        for i, _, shape, n in self._arrays:
+            value = values[i]
+            if type(value) is np.ndarray:
+                if value.dtype != _F64 or value.shape != shape:
+                    return self._slow_pack(values)
+                value = value.tolist()  # float64 elements: Python floats
+            elif type(value) is not list or len(value) != n or not _FLOATS.issuperset(map(type, value)):
+                return self._slow_pack(values)
+            wire[i + 2] = value
+            total += sum(value)
+        if not math.isfinite(total):  # a NaN or inf among them, or finite values whose sum overflowed
+            return self._slow_pack(values)
+        payload = msgpack.packb(dict(zip(self._wire_names, wire, strict=True)), use_bin_type=True)
+        if len(payload) > self.cls.MAX_BYTES:
+            return self._slow_pack(values)
+        return payload
+
+    def _slow_pack(self, values: tuple[Any, ...]) -> bytes:
+        """Build the message (its checks, its FieldError) and encode it."""
+        return encode(self.cls(*values))
+
+    def unpack(self, payload: bytes | bytearray | memoryview) -> tuple:
+        """The field values (`Values`) of a payload that `decode_as(cls, payload)` accepts, arrays as lists of
+        float; DecodeError otherwise, that of decode_as."""
+        cls = self.cls
+        if type(payload) is not bytes or len(payload) > cls.MAX_BYTES:
+            return self._slow_unpack(payload)
+        try:
+            raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        except Exception:  # noqa: BLE001 -- decode_as says what is wrong with it
+            return self._slow_unpack(payload)
+        if type(raw) is not dict or raw.keys() != self._wire_keys or raw["type"] != cls.TYPE:
+            return self._slow_unpack(payload)
+        version = raw["v"]
+        if type(version) is not int or version != cls.VERSION:
+            return self._slow_unpack(payload)
+        for _, name, lo, hi in self._ints:
+            value = raw[name]
+            if type(value) is not int or not lo <= value <= hi:
+                return self._slow_unpack(payload)
+        for _, name in self._bools:
+            if type(raw[name]) is not bool:
+                return self._slow_unpack(payload)
+        total = 0.0
+        for _, name, _, n in self._arrays:
+            value = raw[name]
+            if type(value) is not list or len(value) != n or not _FLOATS.issuperset(map(type, value)):
+                return self._slow_unpack(payload)
+            total += sum(value)
+        if not math.isfinite(total):
+            return self._slow_unpack(payload)
+        return self.Values(*map(raw.__getitem__, self.names))
+
+    def _slow_unpack(self, payload: Any) -> tuple:
+        msg = decode_as(self.cls, payload)  # raises its DecodeError
+        values = msg.__dict__
+        return self.Values(*(values[name].tolist() if type(values[name]) is np.ndarray else values[name]
+                             for name in self.names))

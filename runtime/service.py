@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from interfaces.codec import DecodeError, Message, encode
+from interfaces.codec import DecodeError, FlatCodec, Message, encode
 from interfaces.keys import ALIVE, admin_counters_key, alive_key, decode
 from interfaces.messages import ServiceCounters
 from runtime.bus import open_session
@@ -122,6 +122,18 @@ class Publisher:
                 self._service.count(self._count)  # published, to nobody: counted as before
             return
         payload = encode(msg)
+        with self.lock:
+            self._pub.put(payload)
+            self._service.count(self._count)
+
+    def put_packed(self, codec: FlatCodec, *values: Any) -> None:
+        """`put(codec.cls(*values))` without building the message: `codec.pack` gives the same payload (and
+        refuses the same values, with the construction's FieldError)."""
+        if not self._matching and not self._matched():
+            with self.lock:
+                self._service.count(self._count)  # published, to nobody: counted as before
+            return
+        payload = codec.pack(*values)
         with self.lock:
             self._pub.put(payload)
             self._service.count(self._count)
@@ -231,7 +243,8 @@ class Service:
         """`block=True` for lockstep traffic, which must never be dropped under load."""
         return Publisher(self, key, block=block)
 
-    def subscribe(self, key: str, handler: Callable[[str, Message], None], *, direct: bool = False) -> None:
+    def subscribe(self, key: str, handler: Callable[[str, Any], None], *, direct: bool = False,
+                  decoder: Callable[[bytes], Any] | None = None) -> None:
         """Call `handler(key, message)` for every valid message on `key` (wildcards allowed).
 
         A payload that does not decode is dropped, counted and logged with its key and the reason; an
@@ -241,7 +254,13 @@ class Service:
         to zenoh-python's callback thread (zenoh.handlers.Callback(indirect=False)): one thread wake-up less
         per message, for a realtime handler that is short and never waits long (it holds up that link's
         other messages meanwhile). The network threads have the process's realtime priority (run_node).
+
+        decoder: what turns the payload into what the handler gets, instead of `decode(key, ...)`, for an
+        exact key (e.g. `FlatCodec(ArmState).unpack`: the same checks, the values without a Message); it
+        raises DecodeError as decode does, counted and logged the same way.
         """
+        if decoder is not None and "*" in key:
+            raise ValueError(f"subscribe({key!r}): a decoder is for an exact key")
         count_in, count_bad = counter_name(key, "in"), counter_name(key, "decode_errors")
         exact = "*" not in key  # then every sample's key is `key`: no KeyExpr to turn into a str per sample
 
@@ -250,7 +269,8 @@ class Service:
                 _keep_thread_state()
             sample_key = key if exact else str(sample.key_expr)
             try:
-                msg = decode(sample_key, sample.payload.to_bytes())
+                payload = sample.payload.to_bytes()
+                msg = decode(sample_key, payload) if decoder is None else decoder(payload)
             except DecodeError as exc:
                 self.count(count_bad)
                 self.warning_limited(count_bad, "dropped a malformed message", key=sample_key, reason=exc.reason)

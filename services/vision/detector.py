@@ -30,6 +30,18 @@ import cv2
 import numpy as np
 
 
+def _median_rows(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=0) of an (n >= 1, k) float array without NaNs, bit for bit (the same partition, the
+    same mean of the middle one or two in x's dtype), at a third of its cost: np.median's generic bookkeeping
+    was ~15 % of the detector's time per frame set."""
+    n = x.shape[0]
+    h = n // 2
+    if n % 2:
+        return np.partition(x, h, axis=0)[h]
+    part = np.partition(x, (h - 1, h), axis=0)
+    return (part[h - 1] + part[h]) / 2
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Thresholds of the ball detector. The defaults fit the simulated orange ball (rgba 1 0.45 0)."""
@@ -229,11 +241,11 @@ class BallDetector:
         colours = rgb[y0:y1, x0:x1].astype(np.float32)
         if np.count_nonzero(ring) >= 6:
             bg = colours[ring]
-            g = np.median(bg, axis=0)
+            g = _median_rows(bg)
             spread = float(np.abs(bg - g).mean())
             if float(g @ g) >= self._UNMIX_MIN_BG ** 2 and spread <= self._UNMIX_MAX_SPREAD:
                 core = colours[blob > 0]  # the ball's colour direction: the median chromaticity, so
-                b = np.median(core / np.maximum(np.sqrt((core * core).sum(axis=1, keepdims=True)), 1e-6), axis=0)
+                b = _median_rows(core / np.maximum(np.sqrt((core * core).sum(axis=1, keepdims=True)), 1e-6))
                 b /= max(float(np.sqrt(b @ b)), 1e-6)  # that highlights do not set it
                 sel = region & ~other
                 pts = colours[sel] - g  # (n, 3)

@@ -122,10 +122,24 @@ class Command:
         return WamState(stamp_ns=self.stamp_ns, q=self.q, qd=self.qd, tau=tau, q_desired=self.q_desired,
                         tracking_error=self.q_desired - self.q)
 
+    def wam_state_values(self, tau_sent: ArrayLike | None = None) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
+                                                                         np.ndarray, np.ndarray] | None:
+        """The fields of `wam_state(tau_sent)` in order (stamp_ns, q, qd, tau, q_desired, tracking_error), for
+        a publisher that packs them without building the message (Publisher.put_packed); None as there."""
+        if self.q is None or self.q_desired is None:
+            return None
+        tau = self.tau if tau_sent is None else np.asarray(tau_sent, dtype=float)
+        tau = _ZEROS if tau is None else tau
+        return self.stamp_ns, self.q, self.qd, tau, self.q_desired, self.q_desired - self.q
+
     def wam_status(self, extra_counters: dict[str, int] | None = None) -> WamStatus:
         """WamStatus of this tick; extra_counters (the node's, e.g. decode errors per key) join the core's."""
         counters = self.counters if not extra_counters else {**self.counters, **extra_counters}
         return WamStatus(stamp_ns=self.stamp_ns, state=self.state, reason=self.reason, counters=counters)
+
+
+_ZEROS = np.zeros(N_JOINTS)
+_ZEROS.setflags(write=False)
 
 
 class _Quintic:

@@ -44,14 +44,16 @@ import time
 from collections import deque
 
 from interfaces import keys
-from interfaces.codec import DecodeError
-from interfaces.messages import JointTrajectory, WamStatus
+from interfaces.codec import DecodeError, FlatCodec
+from interfaces.messages import JointTrajectory, WamState, WamStatus
 from runtime.deployment import build
 from runtime.service import LivelinessWatch, Service, counter_name, run_node
 from services.wam_driver.backends import BackendError, create_backend
 from services.wam_driver.config import DriverConfig
 from services.wam_driver.core import REASON_MAX_BYTES, DriverCore, Verdict
 
+#: WamState, 500 Hz: packed from the tick's values (interfaces.codec.FlatCodec: encode's bytes, the same checks)
+WAM_STATE = FlatCodec(WamState)
 STATUS_PERIOD_TICKS = 50  # 10 Hz at 500 Hz
 #: Lockstep: wall time the first tick waits for the required peers' tokens before it brakes instead [s].
 PEER_WAIT_S = 10.0
@@ -388,9 +390,9 @@ class DriverNode:
                 backend.brake()  # nothing to command (idle, braked, fault): the arm holds on its brakes
             if barrier is None:  # realtime: the tick's work, state read to answer sent
                 self._time_tick(time.perf_counter_ns() - work_started)
-        state_msg = command.wam_state(sent)
-        if state_msg is not None:
-            self._pub_state.put(state_msg)
+        state_values = command.wam_state_values(sent)
+        if state_values is not None:  # command.wam_state(sent), packed without building it
+            self._pub_state.put_packed(WAM_STATE, *state_values)
         self._ticks += 1
         if command.state != self._last_state or self._ticks % STATUS_PERIOD_TICKS == 0:
             if command.state != self._last_state:

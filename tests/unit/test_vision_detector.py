@@ -144,3 +144,15 @@ def test_a_wider_hue_range_still_finds_the_ball_without_the_pre_screen():
     wide = BallDetector(DetectorConfig(hue_range=(5, 40)))
     res = wide.detect(disc_image((100.2, 60.6), 3.0))
     np.testing.assert_allclose(res.best.uv_px, (100.2, 60.6), atol=0.15)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 7, 40, 41])
+def test_the_detectors_median_is_numpys_bit_for_bit(n):
+    from services.vision.detector import _median_rows
+
+    rng = np.random.default_rng(n)
+    for _ in range(50):
+        x = (rng.integers(0, 256, size=(n, 3)) / rng.uniform(1.0, 300.0)).astype(np.float32)
+        expected = np.median(x, axis=0)
+        got = _median_rows(x)
+        assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()

@@ -26,12 +26,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from interfaces import keys
+from interfaces.codec import FlatCodec
 from interfaces.messages import ArmState, JointTorque, LockstepTick
 from services.wam_driver.backends.base import Backend, BackendUnavailableError
 
 if TYPE_CHECKING:
     from runtime.service import Service
     from services.wam_driver.config import DriverConfig
+
+
+#: The arm's state and the torque that answers it, 500 Hz each way: decoded and encoded without building
+#: messages (the same checks and bytes as decode_as and encode: interfaces.codec.FlatCodec). A state reaches
+#: the backend as ARM_STATE.Values (stamp_ns, seq, q, qd, tau_applied, epoch; arrays as lists of float).
+ARM_STATE = FlatCodec(ArmState)
+JOINT_TORQUE = FlatCodec(JointTorque)
+_ZERO_TAU = [0.0] * 7
 
 
 class SimBackend(Backend):
@@ -49,16 +58,16 @@ class SimBackend(Backend):
         self._first_state_timeout_s = float(first_state_timeout_s)
         self._lockstep = bool(lockstep)
         self._cond = threading.Condition()
-        self._latest: ArmState | None = None
+        self._latest: Any = None  # ARM_STATE.Values
         self._read_seq = -1
         # Lockstep answers every tick in order (sim_bridge may publish tick k+1 before the answer to k);
         # realtime answers the newest tick, since a stale one is of no use.
-        self._queue: deque[ArmState] = deque()
-        self._current: ArmState | None = None
+        self._queue: deque[Any] = deque()  # of ARM_STATE.Values
+        self._current: Any = None  # ARM_STATE.Values
         self._barriers: dict[int, int | None] = {}  # lockstep: tick seq -> trajectory seq it needs
         self._barrier: int | None = None  # lockstep: that of the tick last read
         self._newest_tick: int | None = None  # lockstep: seq of the newest LockstepTick
-        self._queued: ArmState | None = None  # lockstep: the newest state queued
+        self._queued: Any = None  # ARM_STATE.Values; lockstep: the newest state queued
         self._publisher: Any = None
         self._pushed: Callable[[], None] | None = None  # realtime: push_states' callback
 
@@ -104,7 +113,8 @@ class SimBackend(Backend):
         sim_bridge may be waiting for exactly that answer."""
         return any(msg.seq in self._barriers for msg in list(self._queue)[1:])
 
-    def _on_state(self, _key: str, msg: ArmState) -> None:
+    def _on_state(self, _key: str, msg: Any) -> None:
+        """msg: ARM_STATE.Values (or an ArmState: the same attributes)."""
         with self._cond:
             latest = self._latest
             if (latest is not None and msg.epoch == latest.epoch and msg.seq <= latest.seq
@@ -134,7 +144,8 @@ class SimBackend(Backend):
         if self._lockstep:  # before the state: sim_bridge starts once both are matched
             self._service.subscribe(keys.SIM_LOCKSTEP_TICK, self._on_tick)
         # realtime: the state is answered where it arrives (push_states), on the network thread itself
-        self._service.subscribe(keys.SIM_WAM_STATE, self._on_state, direct=not self._lockstep)
+        self._service.subscribe(keys.SIM_WAM_STATE, self._on_state, direct=not self._lockstep,
+                                decoder=ARM_STATE.unpack)
         if self._lockstep:
             return  # the first tick comes only once the driver is on the bus (sim_bridge waits for it)
         deadline = time.monotonic() + self._first_state_timeout_s
@@ -160,7 +171,7 @@ class SimBackend(Backend):
                 self._cond.wait(remaining)
         return True
 
-    def _read(self) -> tuple[int, np.ndarray, np.ndarray]:
+    def _read(self) -> tuple[int, list[float], list[float]]:
         with self._cond:
             msg = self._queue.popleft() if self._lockstep and self._queue else self._latest
             if self._lockstep and msg is not None:
@@ -170,7 +181,7 @@ class SimBackend(Backend):
         assert msg is not None  # open() or wait_for_state() saw a state
         self._current = msg
         self._read_seq = msg.seq
-        return msg.stamp_ns, np.asarray(msg.q), np.asarray(msg.qd)
+        return msg.stamp_ns, msg.q, msg.qd  # read() makes the arrays
 
     def epoch(self) -> int | None:
         msg = self._current
@@ -179,10 +190,10 @@ class SimBackend(Backend):
     def _brake(self) -> None:
         msg = self._current
         if msg is not None:
-            self._publisher.put(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=np.zeros(7), brake=True))
+            self._publisher.put_packed(JOINT_TORQUE, msg.stamp_ns, msg.seq, _ZERO_TAU, True)
 
     def _write(self, tau: np.ndarray) -> np.ndarray:
         msg = self._current
         assert msg is not None
-        self._publisher.put(JointTorque(stamp_ns=msg.stamp_ns, seq=msg.seq, tau=tau, brake=False))
+        self._publisher.put_packed(JOINT_TORQUE, msg.stamp_ns, msg.seq, tau, False)
         return tau
