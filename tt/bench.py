@@ -168,7 +168,7 @@ def ball_printer(total: int) -> Callable[[int, str], None]:
 LISTENER = "tt bench (listener)"
 
 #: The timing probes listen for at least this much sim time, and at most this much [ns].
-PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 10_000_000_000, 60_000_000_000
+PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 5_000_000_000, 60_000_000_000  # 5 s: ~2500 samples a hop
 
 
 class Collector:
@@ -197,10 +197,10 @@ class Collector:
     def attach(self, session: Any) -> tuple[list[Any], list[Any]]:
         """Subscribe; returns (what the records need for the whole run, the timing probes).
 
-        The probes (every control tick, torque, frame and driver state) cost this listener and the router
-        about a fifth of a core, which a 2-core machine needs for the stack itself; `probes_done` says when
-        they have seen enough (hop latencies and the first returned stroke) to be undeclared. The frame
-        probe comes later, from `attach_frame_probe`."""
+        The probes (every control tick, torque and driver state, and in lockstep the frames) cost this
+        listener a tenth of a core or more, which a 2-core machine needs for the stack itself; `probes_done`
+        says when they have seen enough (hop latencies and the first returned stroke) to be undeclared. The
+        frame probe comes later, from `attach_frame_probe`, and only in lockstep."""
         def declare(pairs):
             return [session.declare_subscriber(key, self._wrap(fn)) for key, fn in pairs]
 
