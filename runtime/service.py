@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import logging
 import os
 import signal
@@ -71,6 +72,17 @@ def _keep_thread_state() -> None:
     if ident not in _KEPT_THREAD_STATES:
         _KEPT_THREAD_STATES.add(ident)
         ctypes.pythonapi.PyGILState_Ensure()
+
+
+def freeze_heap() -> None:
+    """Collect once and move everything alive (modules, models, the node) out of the collector's reach.
+
+    A service's heap after start-up holds ~100,000 objects (MuJoCo, Pinocchio, Zenoh, numpy), and a full
+    collection of it takes ~80 ms: in realtime the cyclic collector's occasional full pass stalled the
+    world loop past its 10 ms slip limit and made the driver miss deadlines. After gc.freeze() a full pass
+    scans only what was made since, and nothing changes but when memory of cycles is freed."""
+    gc.collect()
+    gc.freeze()
 
 
 def counter_name(key: str, what: str) -> str:
@@ -421,7 +433,9 @@ def run_node(name: str, description: str, argv: list[str] | None,
         return 2
     service.install_signal_handlers()
     try:
-        make_node(config, service, lockstep).run()
+        node = make_node(config, service, lockstep)
+        freeze_heap()
+        node.run()
     except errors as exc:
         service.log.error(str(exc))
         return 1

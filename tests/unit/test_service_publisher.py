@@ -96,3 +96,21 @@ def test_a_direct_subscriber_runs_on_the_network_thread_and_counts_as_the_defaul
     assert got == list(range(200))
     assert receiver.counters()[counter_name(keys.SIM_WAM_TORQUE, "in")] == 200
     assert threading.get_ident() not in threads and threads <= service_module._KEPT_THREAD_STATES
+
+
+def test_freeze_heap_takes_the_start_up_heap_out_of_the_collectors_passes():
+    """What run_node does before a node runs: afterwards a full collection has nothing of the start-up heap to
+    scan (it took ~80 ms per pass in a service, enough to stall the realtime world loop)."""
+    import gc
+
+    from runtime.service import freeze_heap
+
+    keep = [[i] for i in range(10_000)]  # a heap to freeze
+    assert len(gc.get_objects()) > 10_000
+    try:
+        freeze_heap()
+        assert gc.get_freeze_count() > 10_000
+        assert len(gc.get_objects()) < 1_000  # what a full pass now scans
+    finally:
+        gc.unfreeze()
+    assert keep
