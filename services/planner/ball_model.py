@@ -236,24 +236,7 @@ class _Flight:
 
     def rk4(self, s: _State, h: float) -> _State:
         """One RK4 step of length h [s] of free flight (no contact)."""
-        px, py, pz, vx, vy, vz = s
-        a1x, a1y, a1z = self.acc(vx, vy, vz)
-        hh = 0.5 * h
-        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
-        a2x, a2y, a2z = self.acc(v2x, v2y, v2z)
-        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
-        a3x, a3y, a3z = self.acc(v3x, v3y, v3z)
-        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
-        a4x, a4y, a4z = self.acc(v4x, v4y, v4z)
-        h6 = h / 6.0
-        return (
-            px + h6 * (vx + 2.0 * (v2x + v3x) + v4x),
-            py + h6 * (vy + 2.0 * (v2y + v3y) + v4y),
-            pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z),
-            vx + h6 * (a1x + 2.0 * (a2x + a3x) + a4x),
-            vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y),
-            vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z),
-        )
+        return self.rk4_stages(s, h)[0]
 
     def _rk4_drag(self, s: _State, h: float) -> _State:
         """rk4() without the Magnus term, acc() inlined (the same operations in the same order)."""
@@ -283,7 +266,7 @@ class _Flight:
 
     def rk4_stages(self, s: _State, h: float) -> tuple[_State, tuple[float, ...]]:
         """rk4(s, h) and its four stage velocities (v, v2, v3, v4) flat, for the Jacobian (rk4_jac's)."""
-        px, py, pz, vx, vy, vz = s  # rk4's arithmetic, operation for operation
+        px, py, pz, vx, vy, vz = s
         a1x, a1y, a1z = self.acc(vx, vy, vz)
         hh = 0.5 * h
         v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
