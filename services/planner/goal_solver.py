@@ -21,6 +21,7 @@ the playing surface), so the centre is at z_t = ball radius when it touches the 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from enum import StrEnum
@@ -137,14 +138,20 @@ class GoalSolverConfig:
     tol: float = 1e-6  # [m] stop when net-height and bounce-point residuals are all below this
     max_iter: int = 12
     t_max: float = 3.0  # [s] flight time budget for one shot
-    # [s] RK4 step of the shooting's iterations (0: the model's dt throughout). The iterations only aim;
-    # the answer is flown with the model's own step and must meet tol there. At 20 ms the flight differs
-    # from the 2 ms one by < 1e-7 m, so the one exact flight almost always confirms (10x fewer steps).
+    # [s] RK4 step of the shooting's iterations (0: the answer's step throughout). The iterations only aim;
+    # the answer is flown with answer_dt and must meet tol there. At 20 ms the flight differs from the
+    # 0.5 ms one by < 2e-7 m, so the one answer flight almost always confirms (10x fewer steps).
     coarse_dt: float = 0.02
+    # [s] RK4 step of the answer's flight, which the net, bounce and table-end checks read (0: the ball
+    # model's dt). A return's net height and bounce point at 10 ms differ from the 0.5 ms flight by < 1e-8 m
+    # (benchmarks/goal_step_error.py), far below tol; the ball model's 2 ms step is for the incoming
+    # flight's prediction, and it made the answer flight half of a hit attempt's time.
+    answer_dt: float = 0.01
 
     def __post_init__(self) -> None:
-        if not (self.tol > 0 and self.max_iter > 0 and self.t_max > 0 and self.coarse_dt >= 0):
-            raise ValueError("GoalSolverConfig: tol, max_iter, t_max must be > 0 and coarse_dt >= 0")
+        if not (self.tol > 0 and self.max_iter > 0 and self.t_max > 0 and self.coarse_dt >= 0
+                and self.answer_dt >= 0):
+            raise ValueError("GoalSolverConfig: tol, max_iter, t_max must be > 0 and coarse_dt, answer_dt >= 0")
         if not (0.0 <= self.racket_friction <= 0.4 and 0.0 <= self.racket_spin_lever <= 1.5):
             raise ValueError("GoalSolverConfig: racket_friction must be in [0, 0.4] (0.4: rolling at once, thin "
                              "shell) and racket_spin_lever in [0, 1.5]")
@@ -154,6 +161,12 @@ class GoalSolverConfig:
 
 _DEFAULT_PARAMS = BallModelParams()
 _DEFAULT_CONFIG = GoalSolverConfig()
+
+
+@functools.lru_cache(maxsize=16)
+def _answer_model(params: BallModelParams, answer_dt: float) -> BallModelParams:
+    """The ball model the goal solver flies its answers with: params with the RK4 step answer_dt (0: as is)."""
+    return params if answer_dt <= 0.0 or answer_dt == params.dt else replace(params, dt=answer_dt)
 
 
 def dragfree_outgoing_velocity(
@@ -220,22 +233,6 @@ _Flown = tuple[np.ndarray, np.ndarray, float, float, tuple | None, tuple | None,
 the step that crosses the robot's table end y = -half_length (ball_model._outgoing_free_drag) or None)"""
 
 
-def _shot_residual(
-    p_e: np.ndarray,
-    O_W: np.ndarray,
-    target: GoalTarget,
-    params: BallModelParams,
-    config: GoalSolverConfig,
-    spin_W: ArrayLike | None,
-) -> tuple[np.ndarray, float, float] | None:
-    """Miss (z_net - z_n, x - x_b, y - y_b) [m] of O_W flown from p_e through the table (a smooth map)."""
-    net, land = ball_model.fly_outgoing(p_e, O_W, 0.0, params, config.t_max, spin_W, table=False)
-    if net is None or land is None:
-        return None
-    res = np.array([net.p_WB[2] - target.z_n, land.p_WB[0] - target.x_b, land.p_WB[1] - target.y_b])
-    return res, net.t, land.t
-
-
 def _broyden(fly, u: np.ndarray, J: np.ndarray, first: _Flown, tol: float, max_iter: int):
     """Broyden's secant method on the virtual target u from (u, J) and its flight; see shoot_outgoing_velocity.
 
@@ -279,7 +276,7 @@ def _shoot(
     spin_W: ArrayLike | None,
     memory: ShootingMemory | None = None,
 ) -> tuple[ShootingResult, tuple | None, tuple | None, tuple | None]:
-    """shoot_outgoing_velocity, plus the raw table-free flight (net, land) of the answer at the model's dt
+    """shoot_outgoing_velocity, plus the raw table-free flight (net, land) of the answer at the answer's step
     and that flight's step across the robot's table end (or None).
 
     With memory, the iterations start from its aim-off and secant matrix (else from u = target, J = I,
@@ -331,7 +328,7 @@ def _shoot(
     elif len(starts) > 1:
         u, J = starts[0]
     first = fly(u)
-    if first is None and not np.array_equal(u, goal):  # that start does not fly at the model's step: cold
+    if first is None and not np.array_equal(u, goal):  # that start does not fly at the answer's step: cold
         u, J = goal.copy(), np.eye(3)
         first = fly(u)
     if first is None:
@@ -362,10 +359,11 @@ def shoot_outgoing_velocity(
     Steps are halved until the miss decreases. The flight ignores the table so the miss is smooth
     (bounce = first descent of the centre to z = r); solve_goal checks the result with the table.
 
-    The iterations fly with config.coarse_dt (to tol / 2); the answer is then flown with the model's
-    step, and Broyden goes on from there (with the coarse secant matrix) until that flight meets tol.
+    The iterations fly with config.coarse_dt (to tol / 2); the answer is then flown with config.answer_dt
+    (0: the model's step), and Broyden goes on from there (with the coarse secant matrix) until that flight
+    meets tol.
     """
-    return _shoot(p_e, target, params, config, spin_W)[0]
+    return _shoot(p_e, target, _answer_model(params, config.answer_dt), config, spin_W)[0]
 
 
 def _table_flight(p: np.ndarray, net: tuple | None, land: tuple | None, params: BallModelParams,
@@ -593,7 +591,7 @@ def _clears_table_end(p: np.ndarray, O_W: np.ndarray, params: BallModelParams, s
                       mark: tuple | None = None) -> bool:
     """Whether the outgoing ball is above the surface (z > r) where it crosses the robot's table end.
 
-    mark: the step (k, s, s1) of the same flight (O_W from p, table-free, the model's step) that crosses the
+    mark: the step (k, s, s1) of the same flight (O_W from p, table-free, the answer's step) that crosses the
     end, if the shooting's last flight saw it: then that step is not flown again (the same numbers).
     """
     y_end = -params.half_length
@@ -647,6 +645,7 @@ def solve_goal(
     Iv = np.asarray(I_W, dtype=float).reshape(3)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(Iv))):
         return _infeasible(p, Iv, target, Infeasible.NOT_FINITE)
+    params = _answer_model(params, config.answer_dt)  # every flight below, and the checks, on the answer's step
     try:
         O_df, t_b = dragfree_outgoing_velocity(
             p, target.x_b, target.y_b, target.z_n, g=params.g, z_t=params.ball_radius

@@ -6,6 +6,7 @@ same checks, and the goal's table flight reused from the shooting equal to a fre
 """
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -102,11 +103,34 @@ def test_coarse_shooting_and_warm_start_give_the_exact_solvers_goals():
     assert rescued <= 3
 
 
+def test_the_answer_step_gives_the_goals_of_the_models_step():
+    """Flying the answer on a 10 ms step (answer_dt) instead of the ball model's 2 ms: the same checks, and
+    an O_W whose miss on the model's own step is within the solver's tolerance (the two flights differ
+    by < 1e-8 m: benchmarks/goal_step_error.py)."""
+    on_model = gs.GoalSolverConfig(answer_dt=0.0)
+    assert gs.GoalSolverConfig().answer_dt == 0.01
+    compared = 0
+    for p_e, I_W, target in _cases(120, 7):
+        ref = gs.solve_goal(p_e, I_W, target, P, on_model)
+        goal = gs.solve_goal(p_e, I_W, target, P)
+        assert _flags(goal) == _flags(ref)
+        if not ref.feasible:
+            continue
+        compared += 1
+        np.testing.assert_allclose(goal.O_W, ref.O_W, atol=1e-5)  # [m/s]: 1e-6 m of miss
+        net, land = bm.fly_outgoing(p_e, goal.O_W, 0.0, P, on_model.t_max, table=False)  # as the shooting flies
+        miss = [net.p_WB[2] - target.z_n, land.p_WB[0] - target.x_b, land.p_WB[1] - target.y_b]
+        assert np.max(np.abs(miss)) <= 1.05 * on_model.tol  # flown on the model's 2 ms step
+    assert compared > 60
+
+
 def _assert_checks_are_a_fresh_flights(p_e: np.ndarray, target: gs.GoalTarget, goal: gs.Goal) -> None:
     """The goal's net and bounce checks, times and residual are find_net_crossing's and find_bounce's, flying
     O_W with the table afresh."""
-    net = bm.find_net_crossing(p_e, goal.O_W, 0.0, P, gs.GoalSolverConfig().t_max)
-    bounce = bm.find_bounce(p_e, goal.O_W, 0.0, P, gs.GoalSolverConfig().t_max)
+    config = gs.GoalSolverConfig()
+    answer_model = replace(P, dt=config.answer_dt)  # the goal's flights are on the answer's step
+    net = bm.find_net_crossing(p_e, goal.O_W, 0.0, answer_model, config.t_max)
+    bounce = bm.find_bounce(p_e, goal.O_W, 0.0, answer_model, config.t_max)
     assert goal.clears_net == bool(net is not None and net.clears_net and net.n_bounces == 0)
     assert goal.lands_on_table == bool(bounce is not None and bounce.on_opponent_court)
     assert (goal.t_net == net.t) if net is not None else math.isnan(goal.t_net)
@@ -140,6 +164,8 @@ def test_a_warm_start_takes_fewer_iterations():
 def test_goal_solver_config_is_checked():
     with pytest.raises(ValueError, match="coarse_dt"):
         gs.GoalSolverConfig(coarse_dt=-1.0)
+    with pytest.raises(ValueError, match="answer_dt"):
+        gs.GoalSolverConfig(answer_dt=-0.01)
 
 
 def test_the_out_of_reach_table_is_not_sampled_and_the_plans_are_the_same():
