@@ -496,7 +496,7 @@ class SimBridge:
                             return
                         snapshot = newer
                         self.service.count("realtime_frames_dropped")
-                for frame in renderer.render(snapshot):
+                for frame in renderer.render_each(snapshot):  # each published before the next camera renders
                     self._pub_frame[frame.camera].put(frame)
         except Exception as exc:  # a dead render thread must be loud, not a silent stop of the frames
             self.service.log.exception("render thread failed", extra={"fields": {"error": repr(exc)}})

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,20 +135,23 @@ class CameraRenderer:
 
     def render(self, snapshot: FrameSnapshot) -> list[CameraFrame]:
         """One rgb8 CameraFrame per camera, as the bus carries it (`frame.image()` is a view of its pixels)."""
+        return list(self.render_each(snapshot))
+
+    def render_each(self, snapshot: FrameSnapshot) -> Iterator[CameraFrame]:
+        """render(), each frame handed out as soon as it is rendered: sim_bridge publishes a camera's frame
+        while the next camera renders, so that vision detects in it meanwhile."""
         m, d = self.model, self.data
         d.qpos[:] = snapshot.qpos
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
-        self._gl.make_current()
-        frames = []
         height, width = self._pixels.shape[:2]
         for name, cam in self._cameras:
+            self._gl.make_current()  # again after each hand-out: the caller may have used another context
             mujoco.mjv_updateScene(m, d, self._option, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
             mujoco.mjr_render(self._rect, self._scene, self._context)
             mujoco.mjr_readPixels(self._pixels, None, self._rect, self._context)
-            frames.append(CameraFrame(stamp_ns=snapshot.stamp_ns, camera=name, seq=snapshot.seq, width=width,
-                                      height=height, encoding="rgb8", data=self._pixels[::-1].tobytes()))
-        return frames
+            yield CameraFrame(stamp_ns=snapshot.stamp_ns, camera=name, seq=snapshot.seq, width=width,
+                              height=height, encoding="rgb8", data=self._pixels[::-1].tobytes())
 
     def close(self) -> None:
         if self._gl is not None:

@@ -10,7 +10,9 @@ triangulated and gated by their reprojection residuals. A frame set answered "no
 cameras saw nothing and what their detectors made of it, or which gate refused the point.
 
 The node on top (services/vision/node.py) decodes CameraFrame payloads with `decode_frame`, groups them by
-seq with `FrameSetAssembler`, calls `process` and publishes `Observation.to_message(seq)`.
+seq with `FrameSetAssembler`, calls `process` and publishes `Observation.to_message(seq)`. It hands each frame
+to `detect_ahead` as it arrives, so that a set's first frames are searched while its last one is still on its
+way; `process` uses those searches where their inputs are still the set's (the same results as without).
 """
 
 from __future__ import annotations
@@ -159,6 +161,7 @@ class VisionCore:
         self.last_refusal = ""
         self._gravity = np.array(c.gravity_W, float)
         self._bounds = np.array(c.bounds_W, float)
+        self._track_version = 0  #: moves with every change of the track (what a frame searched ahead used)
         self.reset()
 
     def reset(self) -> None:
@@ -166,6 +169,17 @@ class VisionCore:
         self._p_last: np.ndarray | None = None
         self._v_last: np.ndarray | None = None
         self._t_last: int | None = None
+        self._track_version += 1
+        self._ahead: dict[str, _Ahead] = {}
+
+    def detect_ahead(self, frame: DecodedFrame) -> None:
+        """Search one frame now, before its frame set is complete; `process` takes the result when the set's
+        time is this frame's stamp and the track has not moved since (else it searches again)."""
+        if frame.camera not in self.cameras:
+            return
+        p_pred, reach_m = self._predict(frame.stamp_ns)
+        found = self._detect(frame.camera, frame.image, frame.stamp_ns, p_pred, reach_m)
+        self._ahead[frame.camera] = _Ahead(frame.stamp_ns, frame.image, self._track_version, found)
 
     # ---- frames --------------------------------------------------------------------------------------
     def decode_frame(self, payload: bytes | bytearray | memoryview) -> DecodedFrame | None:
@@ -227,7 +241,13 @@ class VisionCore:
         p_pred, reach_m = self._predict(t_ns)
         candidates: dict[str, tuple[Detection, ...]] = {}
         for name, (stamp_ns, image) in usable.items():
-            views[name], found = self._detect(name, image, stamp_ns, p_pred, reach_m)
+            ahead = self._ahead.pop(name, None)
+            if (ahead is not None and ahead.image is image and ahead.stamp_ns == stamp_ns == t_ns
+                    and ahead.track_version == self._track_version):
+                views[name], found = ahead.result  # searched on arrival with these very inputs
+            else:
+                views[name], found = self._detect(name, image, stamp_ns, p_pred, reach_m)
+            self._count_search(views[name].search)
             if found:
                 candidates[name] = found
                 k.detections[name] += 1
@@ -302,6 +322,7 @@ class VisionCore:
         else:
             self._v_last = None
         self._p_last, self._t_last = p_W.copy(), t_ns
+        self._track_version += 1
 
     def _window(self, cam: PinholeCamera, p_pred: np.ndarray, reach_m: float
                 ) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
@@ -322,19 +343,35 @@ class VisionCore:
 
     def _detect(self, name: str, image: np.ndarray, stamp_ns: int, p_pred: np.ndarray | None,
                 reach_m: float) -> tuple[CameraView, tuple[Detection, ...]]:
-        k, detector = self.counters, self.detectors[name]
+        """The search of one image (counted by process, from the view's `search`, once it is used)."""
+        detector = self.detectors[name]
         win = self._window(self.cameras[name], p_pred, reach_m) if p_pred is not None else None
         if win is not None:
-            k.window_searches += 1
             res = detector.detect(image, win[0], near_uv_px=win[1])
             if res.candidates:
                 return CameraView(stamp_ns, res.best, "window", ""), res.candidates
-            k.window_fallbacks += 1
             res = detector.detect(image, None, near_uv_px=win[1])
             return CameraView(stamp_ns, res.best, "window+full", res.reason), res.candidates
-        k.full_searches += 1
         res = detector.detect(image)
         return CameraView(stamp_ns, res.best, "full", res.reason), res.candidates
+
+    def _count_search(self, search: str) -> None:
+        k = self.counters
+        if search == "full":
+            k.full_searches += 1
+        else:  # "window", or "window+full": the window was empty
+            k.window_searches += 1
+            k.window_fallbacks += search == "window+full"
+
+
+@dataclass(frozen=True)
+class _Ahead:
+    """A frame searched on arrival (VisionCore.detect_ahead): its inputs, and what _detect found."""
+
+    stamp_ns: int
+    image: np.ndarray
+    track_version: int  #: VisionCore._track_version when searched: the track's prediction it used
+    result: tuple[CameraView, tuple[Detection, ...]]
 
 
 class FrameSetAssembler:

@@ -98,6 +98,7 @@ class VisionNode:
                 assembler = FrameSetAssembler(self.config.cameras)
                 newest_ns.clear()
             newest_ns[frame.camera] = frame.stamp_ns
+            core.detect_ahead(frame)  # while the set's other frames are still being rendered or sent
             self._answer(core, assembler.add(frame))
         self._answer(core, assembler.flush())
 

@@ -10,7 +10,7 @@ import pytest
 
 from interfaces.codec import decode_as, encode
 from interfaces.messages import BallObservation, CameraCalibration, CameraFrame
-from services.vision.core import FrameSetAssembler, VisionConfig, VisionCore
+from services.vision.core import DecodedFrame, FrameSetAssembler, VisionConfig, VisionCore
 from services.vision.triangulation import PinholeCamera
 
 W, H = 320, 240
@@ -114,6 +114,54 @@ def test_the_track_times_out(core):
     before = core.counters.full_searches
     core.process(frame_set(12 * 16_666_667, (0.0, 0.0, 0.4)))
     assert core.counters.full_searches == before + 2
+
+
+def _views(obs) -> dict:
+    return {n: (v.stamp_ns, v.search, v.reason, None if v.detection is None else
+                (tuple(v.detection.uv_px), v.detection.radius_px, v.detection.area_px)) for n, v in obs.views.items()}
+
+
+def _frames(stamp_ns: int, p_WB, seq: int) -> list[DecodedFrame]:
+    return [DecodedFrame(c, seq, stamp_ns, image(c, p_WB)) for c in ("cam_left", "cam_right")]
+
+
+def test_frames_searched_ahead_give_the_same_observations_and_counters():
+    """detect_ahead (the node's search of each frame on arrival) changes nothing that process answers: its
+    search is used only where the inputs are the set's (same image, stamp and track), else searched again."""
+    plain, ahead = VisionCore(CALS, VisionConfig()), VisionCore(CALS, VisionConfig())
+    searches = {"n": 0}
+    detect = ahead._detect
+
+    def counted(*args):
+        searches["n"] += 1
+        return detect(*args)
+
+    ahead._detect = counted
+    states = flight(16)
+    used = 0
+    for k, (stamp, p) in enumerate(states):
+        frames = _frames(stamp, None if k == 9 else p, k)
+        sets = [{f.camera: (f.stamp_ns, f.image) for f in frames}]
+        if k % 4 == 1:  # the next set's left frame arrives before this set is processed: searched again
+            nxt = _frames(states[k + 1][0], states[k + 1][1], k + 1)[0]
+            for f in frames:
+                ahead.detect_ahead(f)
+            ahead.detect_ahead(nxt)
+        elif k % 4 == 2:  # a frame of another stamp (skew): not the set's time, searched again
+            frames[1] = DecodedFrame("cam_right", k, stamp - 1_000, frames[1].image)
+            sets = [{f.camera: (f.stamp_ns, f.image) for f in frames}]
+            for f in frames:
+                ahead.detect_ahead(f)
+        else:
+            for f in frames:
+                ahead.detect_ahead(f)
+        before = searches["n"]
+        a, b = plain.process(sets[0]), ahead.process(sets[0])
+        used += searches["n"] == before  # no search in process: both taken from detect_ahead
+        assert a.seen == b.seen and a.reason == b.reason and _views(a) == _views(b)
+        assert (a.p_WB is None and b.p_WB is None) or np.array_equal(a.p_WB, b.p_WB)
+    assert plain.counters == ahead.counters
+    assert used >= 6
 
 
 def test_one_camera_dropped_gives_no_output_and_no_crash(core):
