@@ -214,14 +214,20 @@ def name_os_thread(name: str) -> None:
 _DRAW_LAUNCHER: Launcher | None = None
 
 
-def _start_draw_process(world_config: WorldConfig, seed: int) -> None:
+def _start_draw_process(world_config: WorldConfig, seed: int, bridge_pid: int) -> None:
     """In the draw process, before its first draw: end with the bridge (PR_SET_PDEATHSIG, even when the
-    bridge is killed), a name for top, and the launcher the world would have built."""
+    bridge is killed), a name for top, and the launcher the world would have built.
+
+    The signal only comes for a death after prctl: a bridge killed while this process was still starting
+    (its imports take a second) has already left it to init, so it exits here instead of waiting forever
+    for a draw (its own copy of the pool's queue keeps that pipe open)."""
     global _DRAW_LAUNCHER
     from sim_bridge.world import make_launcher
 
     with contextlib.suppress(OSError, AttributeError):  # not Linux: the pool's pipe still ends it
         ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != bridge_pid:
+        os._exit(0)  # the bridge died before prctl: no signal will come
     name_os_thread("sim-launcher")
     _DRAW_LAUNCHER = make_launcher(world_config, seed)
 
@@ -265,7 +271,8 @@ class _NextDraw:
                 set_thread_priority(0)
                 # spawn, not fork: the bridge already runs Zenoh's threads, which a forked child would lack
                 self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_start_draw_process, initargs=(world_config, seed))
+                                                 initializer=_start_draw_process,
+                                                 initargs=(world_config, seed, os.getpid()))
                 self._next.extend(self._pool.submit(_draw_in_process) for _ in range(self.AHEAD))
             except BaseException as exc:  # noqa: BLE001 -- raised again in the constructing thread
                 failed.append(exc)

@@ -3,7 +3,9 @@ when the world loop runs late."""
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import sys
 
 import pytest
 
@@ -14,6 +16,7 @@ from sim_bridge.node import (
     WINDOW_WHILE_LATE_NS,
     DrawProcessError,
     _NextDraw,
+    _start_draw_process,
     realtime_step_at,
 )
 from sim_bridge.world import WorldConfig, make_launcher
@@ -67,6 +70,24 @@ def test_a_dead_draw_process_is_named_when_a_serve_is_taken():
                 draws.take()
     finally:
         draws.close()
+
+
+def _start_then_exit_3(bridge_pid: int) -> None:
+    """A draw process's start-up, in a process of its own: exit code 3 if it went on to draw."""
+    _start_draw_process(WorldConfig(), 0, bridge_pid)
+    sys.exit(3)
+
+
+@pytest.mark.parametrize("bridge", ["alive", "died before prctl"])
+def test_a_draw_process_whose_bridge_died_while_it_started_ends_itself(bridge):
+    """PR_SET_PDEATHSIG only fires for a parent that dies after it is set: a bridge killed in the draw
+    process's first second (its imports) left it waiting on the pool's queue for good (seen as a process
+    left behind by tests/integration/test_tt_up.py, which kills sim_bridge as soon as the stack is up)."""
+    parent = os.getpid() if bridge == "alive" else 1  # init: not this test's process, as for an orphan
+    process = multiprocessing.get_context("spawn").Process(target=_start_then_exit_3, args=(parent,))
+    process.start()
+    process.join(60)
+    assert process.exitcode == (3 if bridge == "alive" else 0)
 
 
 def test_the_ticks_messages_packed_from_values_are_the_messages_bytes():
