@@ -316,7 +316,9 @@ class SimBridge:
         self.inbox = _Inbox(self.barrier)
         lockstep = config.mode == "lockstep"
         s = service
-        self._pub_clock = s.publisher(keys.CLOCK)
+        # lockstep: nothing the world publishes per tick is dropped under load (the clock was the one on
+        # Zenoh's DROP there: a busy CI machine lost one, and a recording missed it)
+        self._pub_clock = s.publisher(keys.CLOCK, block=lockstep)
         self._pub_state = s.publisher(keys.SIM_WAM_STATE, block=lockstep)
         self._pub_tick = s.publisher(keys.SIM_LOCKSTEP_TICK, block=True) if lockstep else None
         self._pub_truth = s.publisher(keys.SIM_BALL_TRUTH, block=lockstep)
