@@ -66,9 +66,9 @@ def measure(transport: str, round_trips: int) -> dict[str, float | bool]:
     s = session(transport, listen_port=port)
     child = subprocess.Popen([sys.executable, __file__, "--echo", transport, str(port)],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    answered = threading.Event()
+    subscriber = s.declare_subscriber(PONG_KEY, lambda _sample: answered.set())
     try:
-        answered = threading.Event()
-        subscriber = s.declare_subscriber(PONG_KEY, lambda _sample: answered.set())
         ping = s.declare_publisher(PING_KEY)
         deadline = time.monotonic() + 10.0
         while not answered.is_set():  # until the link is up and the echo answers

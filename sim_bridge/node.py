@@ -317,7 +317,7 @@ class SimBridge:
         lockstep = config.mode == "lockstep"
         s = service
         # lockstep: nothing the world publishes per tick is dropped under load (the clock was the one on
-        # Zenoh's DROP there: a busy CI machine lost one, and a recording missed it)
+        # Zenoh's DROP there, the likely cause of a recording on a busy CI machine that missed one)
         self._pub_clock = s.publisher(keys.CLOCK, block=lockstep)
         self._pub_state = s.publisher(keys.SIM_WAM_STATE, block=lockstep)
         self._pub_tick = s.publisher(keys.SIM_LOCKSTEP_TICK, block=True) if lockstep else None
