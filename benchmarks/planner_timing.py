@@ -24,6 +24,7 @@ import numpy as np
 
 from interfaces.messages import JointTrajectory
 from runtime.deployment import load_deployment, section
+from runtime.service import freeze_heap
 from services.arm_model import load_arm_model
 from services.planner import ball_model as bm
 from services.planner import goal_solver as gs
@@ -78,6 +79,7 @@ def main() -> None:
     print(f"IK (random reachable targets):   {stats(t_ik)}; failures {fails}")
 
     core = PlannerCore(cfg, arm, np.random.default_rng(1))
+    freeze_heap()  # as every service does once started: no full collection of the imports' heap mid-plan
     start = JointState.at_rest(cfg.q_preparation)
     t_goal, t_att, ok = [], [], 0
     for v0 in serves(args.n // 4, rng, cfg.ball):

@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from services.planner import flight_kernels as fk
+
 __all__ = [
     "BallModelParams",
     "Bounce",
@@ -235,6 +237,8 @@ class _Flight:
         self.km = params.magnus_coeff
         self.cw = params.spin_decay
         self.lev0, self.lev1 = params.spin_lever, params.spin_lever_slope
+        #: the law as the compiled loops take it (flight_kernels): h, kd, g, c, r, hx, hy
+        self.law = np.array([self.h, self.kd, self.g, self.cw, self.r, self.hx, self.hy])
         if spin_W is None:
             w = (0.0, 0.0, 0.0)
         else:
@@ -525,41 +529,27 @@ class _Flight:
               ) -> tuple[list[_State], list[tuple[float, float, float]], list[_Contact], _Flight, bool]:
         """Up to n steps of h from s: `s, c = fl.step(s, h); fl = fl.advance(c, h)` n times, bit for bit.
 
-        A spinning ball's free steps (no contact possible in them) go straight to _rk4_mag, with decay()
-        inlined (the same operations in the same order: tests/unit/test_planner_fast_paths.py); other steps go
-        through step() and advance(). The planner's candidate flight and plane crossings are ~100 such steps.
+        A spinning ball's free steps (no contact possible in them) are taken by the compiled loop
+        flight_kernels.free_steps, _rk4_mag's and decay()'s operations in the same order (bit for bit:
+        tests/unit/test_planner_fast_paths.py); other steps go through step() and advance(). The planner's
+        candidate flight and plane crossings are ~100 such steps.
         Returns (the state after each step, the spin [rad/s] after each step, the contacts on the way, the flight
         for the next step, crossing_next). Stops early before a step that crosses y = stop_y downward
         (s[1] > stop_y >= s1[1]: crossing_next, the step not taken), or after a step that ends below floor_z [m].
         """
         fl = self
         h = fl.h
-        r = fl.r
-        touch_z = r - _PENETRATION_TOL
-        hx, hy = fl.hx, fl.hy
         states: list[_State] = []
         spins: list[tuple[float, float, float]] = []
         contacts: list[_Contact] = []
         while len(states) < n:
-            px, py, pz, vx, vy, vz = s
-            if fl.mag and not (fl.table and vz < 0.0 and touch_z < pz < r and abs(px) <= hx and abs(py) <= hy):
-                s1 = fl._rk4_mag(s, h)
-                if not (fl.table and pz >= r > s1[2]):  # no contact in this step: step() gives s1 too
-                    if py > stop_y >= s1[1]:
-                        return states, spins, contacts, fl, True
-                    if fl.cw != 0.0 and fl.wn != 0.0:  # decay(h), inlined
-                        f = 1.0 / (1.0 + fl.cw * fl.wn * h)
-                        fl.wn *= f
-                        ox, oy, oz = fl.w
-                        fl.w = (f * ox, f * oy, f * oz)
-                        mx, my, mz = fl.mw
-                        fl.mw = (f * mx, f * my, f * mz)
-                    states.append(s1)
-                    spins.append(fl.w)
-                    s = s1
-                    if s1[2] < floor_z:
-                        break
-                    continue
+            if fl.mag:  # the free steps up to the next one that may touch the table, compiled
+                s, stop = fl._free_steps(s, n - len(states), stop_y, floor_z, states, spins)
+                if stop == fk.CROSSING_NEXT:
+                    return states, spins, contacts, fl, True
+                if stop != fk.CONTACT_NEXT:  # n steps taken, or below the floor
+                    break
+            py = s[1]
             s1, contact = fl.step(s, h)
             if py > stop_y >= s1[1]:
                 return states, spins, contacts, fl, True
@@ -572,6 +562,21 @@ class _Flight:
             if s1[2] < floor_z:
                 break
         return states, spins, contacts, fl, False
+
+    def _free_steps(self, s: _State, n: int, stop_y: float, floor_z: float, states: list[_State],
+                    spins: list[tuple[float, float, float]]) -> tuple[_State, int]:
+        """steps()' free steps of this spinning flight, compiled: appends them (their states and spins),
+        decays the spin in place, and returns (the state after them, flight_kernels' stop)."""
+        out_s, out_w = np.empty((n, 6)), np.empty((n, 3))
+        w, mw = np.array(self.w), np.array(self.mw)
+        k, stop, self.wn = fk.free_steps(np.array(s), w, mw, self.wn, self.law, self.table, n, stop_y, floor_z,
+                                         out_s, out_w)
+        if k:
+            states.extend(map(tuple, out_s[:k].tolist()))
+            spins.extend(map(tuple, out_w[:k].tolist()))
+            self.w, self.mw = tuple(w.tolist()), tuple(mw.tolist())
+            s = states[-1]
+        return s, stop
 
     # -- Jacobians -------------------------------------------------------------------------------
     def acc_jac(self, vx: float, vy: float, vz: float) -> np.ndarray:
@@ -975,7 +980,7 @@ def _outgoing(
     r = fl.r
     floor = fl.params.floor_z + r
     if not fl.table:
-        return _outgoing_free(fl, s, t_max, want_net)
+        return _outgoing_free(fl, s, t_max, want_net)[:2]
     net = None
     land = None
     bounces = 0
@@ -1003,21 +1008,38 @@ def _outgoing(
     return net, land
 
 
+_Mark = tuple[int, _State, _State]
+"""(step index k, state at the step's start, state at its end) of a flight"""
+
+
 def _outgoing_free(
-    fl: _Flight, s: _State, t_max: float, want_net: bool
-) -> tuple[tuple[float, _State, int] | None, tuple[float, _Contact] | None]:
-    """_outgoing without the table (shooting's flights): the same steps and events, no step() per step."""
+    fl: _Flight, s: _State, t_max: float, want_net: bool, watch_y: float = -math.inf
+) -> tuple[tuple[float, _State, int] | None, tuple[float, _Contact] | None, _Mark | None]:
+    """_outgoing without the table (shooting's flights): the same steps and events, no step() per step.
+
+    The steps between events are flown by the compiled loop flight_kernels.free_to_event (fl.rk4's
+    operations in the same order, bit for bit: tests/unit/test_planner_fast_paths.py), the events (the net
+    plane, the descent to z = r) here. Third item: the first step that crosses the plane y = watch_y upward
+    (goal_solver's table-end check reads it instead of flying the same steps again), or None.
+    """
     h = fl.h
     r = fl.r
     floor = fl.params.floor_z + r
-    if not fl.mag:
-        return _outgoing_free_drag(fl, s, t_max, want_net)[:2]
     rk4 = fl.rk4
     net = None
     land = None
+    mark = None
     elapsed = 0.0
-    for _ in range(math.ceil(t_max / h)):
-        s1 = rk4(s, h)
+    n = math.ceil(t_max / h)
+    k = 0
+    at, after, mw, law = np.array(s), np.empty(6), np.array(fl.mw), fl.law[[0, 1, 2, 4]]
+    while k < n:
+        taken, stop, elapsed = fk.free_to_event(at, mw, fl.mag, law, n - k, elapsed, net is None, land is None,
+                                                watch_y if mark is None else -math.inf, floor, after)
+        k += taken
+        if stop != fk.EVENT:
+            break
+        s, s1 = tuple(at.tolist()), tuple(after.tolist())
         if net is None and s[1] < 0.0 <= s1[1]:
             tau = fl.plane_time(s, s1, h, 1, 0.0, with_contact=False)
             net = (elapsed + tau, rk4(s, tau) if tau > 0.0 else s, 0)
@@ -1025,77 +1047,14 @@ def _outgoing_free(
             tau = fl.plane_time(s, s1, h, 2, r, with_contact=False)
             sc = rk4(s, tau)
             land = (elapsed + tau, _Contact(tau, sc, fl.bounce(sc), fl))
-        s = s1
+        if mark is None and s[1] < watch_y <= s1[1]:
+            mark = (k, s, s1)
+        at[:] = after
         elapsed += h
+        k += 1
         if land is not None and (net is not None or not want_net):
             break
         if s1[2] < floor:
-            break
-    return net, land
-
-
-_Mark = tuple[int, _State, _State]
-"""(step index k, state at the step's start, state at its end) of a flight"""
-
-
-def _outgoing_free_drag(
-    fl: _Flight, s: _State, t_max: float, want_net: bool, watch_y: float = -math.inf
-) -> tuple[tuple[float, _State, int] | None, tuple[float, _Contact] | None, _Mark | None]:
-    """_outgoing_free without spin, with _Flight._rk4_drag's arithmetic inlined in the loop.
-
-    The same operations in the same order as a call of fl.rk4 per step (bit for bit), without the call
-    and the tuples per step: the shooting's flights are a third of a hit attempt. Events (the net
-    plane, the descent to z = r) are handled by the same code as _outgoing_free, from the same states.
-    Third item: the first step that crosses the plane y = watch_y upward (goal_solver's table-end check
-    reads it instead of flying the same steps again), or None.
-    """
-    h = fl.h
-    r = fl.r
-    floor = fl.params.floor_z + r
-    rk4 = fl.rk4
-    sqrt = math.sqrt
-    kd, g = fl.kd, fl.g
-    hh = 0.5 * h
-    h6 = h / 6.0
-    px, py, pz, vx, vy, vz = s
-    net = None
-    land = None
-    mark = None
-    elapsed = 0.0
-    for k in range(math.ceil(t_max / h)):
-        c = -kd * sqrt(vx * vx + vy * vy + vz * vz)
-        a1x, a1y, a1z = c * vx, c * vy, c * vz - g
-        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
-        c = -kd * sqrt(v2x * v2x + v2y * v2y + v2z * v2z)
-        a2x, a2y, a2z = c * v2x, c * v2y, c * v2z - g
-        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
-        c = -kd * sqrt(v3x * v3x + v3y * v3y + v3z * v3z)
-        a3x, a3y, a3z = c * v3x, c * v3y, c * v3z - g
-        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
-        c = -kd * sqrt(v4x * v4x + v4y * v4y + v4z * v4z)
-        a4x, a4y, a4z = c * v4x, c * v4y, c * v4z - g
-        qx = px + h6 * (vx + 2.0 * (v2x + v3x) + v4x)
-        qy = py + h6 * (vy + 2.0 * (v2y + v3y) + v4y)
-        qz = pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z)
-        ux = vx + h6 * (a1x + 2.0 * (a2x + a3x) + a4x)
-        uy = vy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y)
-        uz = vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z)
-        if (net is None and py < 0.0 <= qy) or (land is None and pz >= r > qz):  # an event in this step
-            s, s1 = (px, py, pz, vx, vy, vz), (qx, qy, qz, ux, uy, uz)
-            if net is None and py < 0.0 <= qy:
-                tau = fl.plane_time(s, s1, h, 1, 0.0, with_contact=False)
-                net = (elapsed + tau, rk4(s, tau) if tau > 0.0 else s, 0)
-            if land is None and pz >= r > qz:
-                tau = fl.plane_time(s, s1, h, 2, r, with_contact=False)
-                sc = rk4(s, tau)
-                land = (elapsed + tau, _Contact(tau, sc, fl.bounce(sc), fl))
-        if py < watch_y <= qy and mark is None:
-            mark = (k, (px, py, pz, vx, vy, vz), (qx, qy, qz, ux, uy, uz))
-        px, py, pz, vx, vy, vz = qx, qy, qz, ux, uy, uz
-        elapsed += h
-        if land is not None and (net is not None or not want_net):
-            break
-        if qz < floor:
             break
     return net, land, mark
 

@@ -230,7 +230,7 @@ class ShootingMemory:
 
 _Flown = tuple[np.ndarray, np.ndarray, float, float, tuple | None, tuple | None, tuple | None]
 """(O_W [m/s], miss (z_net - z_n, x - x_b, y - y_b) [m], t_net [s], t_land [s], raw net, raw land,
-the step that crosses the robot's table end y = -half_length (ball_model._outgoing_free_drag) or None)"""
+the step that crosses the robot's table end y = -half_length (ball_model._outgoing_free) or None)"""
 
 
 def _broyden(fly, u: np.ndarray, J: np.ndarray, first: _Flown, tol: float, max_iter: int):
@@ -295,10 +295,8 @@ def _shoot(
             except InfeasibleGoalError:
                 return None
             s = (*s0, float(O_W[0]), float(O_W[1]), float(O_W[2]))
-            if fl.mag:
-                (net, land), end = ball_model._outgoing(fl, s, config.t_max), None
-            else:  # the same flight, watching the table end for _clears_table_end
-                net, land, end = ball_model._outgoing_free_drag(fl, s, config.t_max, True, -params.half_length)
+            # the flight also watches the table end, for _clears_table_end
+            net, land, end = ball_model._outgoing_free(fl, s, config.t_max, True, -params.half_length)
             if net is None or land is None:
                 return None
             z_net = net[1][2]

@@ -194,30 +194,52 @@ def test_the_out_of_reach_table_is_not_sampled_and_the_plans_are_the_same():
 # -- second round (issue 14, item 2) ------------------------------------------------------------------
 
 
+def _free_flight_per_step(fl, s, t_max, want_net, watch_y):
+    """ball_model._outgoing_free as one fl.rk4 call per step (its form before the compiled loop)."""
+    h, r = fl.h, fl.r
+    floor = fl.params.floor_z + r
+    net = land = mark = None
+    elapsed = 0.0
+    for k in range(math.ceil(t_max / h)):
+        s1 = fl.rk4(s, h)
+        if net is None and s[1] < 0.0 <= s1[1]:
+            tau = fl.plane_time(s, s1, h, 1, 0.0, with_contact=False)
+            net = (elapsed + tau, fl.rk4(s, tau) if tau > 0.0 else s, 0)
+        if land is None and s[2] >= r > s1[2]:
+            tau = fl.plane_time(s, s1, h, 2, r, with_contact=False)
+            sc = fl.rk4(s, tau)
+            land = (elapsed + tau, bm._Contact(tau, sc, fl.bounce(sc), fl))
+        if mark is None and s[1] < watch_y <= s1[1]:
+            mark = (k, s, s1)
+        s = s1
+        elapsed += h
+        if land is not None and (net is not None or not want_net):
+            break
+        if s1[2] < floor:
+            break
+    return net, land, mark
+
+
 @pytest.mark.parametrize("dt", [P.dt, 0.02])
-def test_inlined_free_flight_is_the_per_step_flight_bit_for_bit(dt):
-    """_outgoing_free_drag (RK4 inlined in the loop) flies the same steps and events as a call of fl.rk4 per
-    step (the generic loop, forced here), and its table-end mark is that flight's step across y = -1.37."""
-    params = bm.BallModelParams(dt=dt)
+@pytest.mark.parametrize("spin", [False, True])
+def test_the_compiled_free_flight_is_the_per_step_flight_bit_for_bit(dt, spin):
+    """_outgoing_free (its steps in flight_kernels.free_to_event) flies the same steps and events as a call of
+    fl.rk4 per step, with and without the Magnus term, and its table-end mark is that flight's step across
+    y = -1.37 (the robot's table end)."""
+    params = replace(SIM_BALL if spin else P, dt=dt)
     rng = np.random.default_rng(8)
-    events = 0
+    events = marks = 0
     for _ in range(300):
         s = (rng.uniform(-0.8, 0.8), rng.uniform(-2.3, -1.2), rng.uniform(-0.3, 0.4),
              rng.uniform(-2, 2), rng.uniform(3, 9), rng.uniform(-1, 4))
+        w = rng.uniform(-150, 150, 3) if spin else None
         for want_net in (True, False):
-            fast = bm._Flight(params, None, table=False)
-            generic = bm._Flight(params, None, table=False)
-            generic.mag = True  # the generic loop (rk4 is still the drag-only step: no spin)
-            net, land, mark = bm._outgoing_free_drag(fast, s, 3.0, want_net, -params.half_length)
-            assert repr((net, land)) == repr(bm._outgoing_free(generic, s, 3.0, want_net))
-            events += land is not None
-            if mark is not None:  # the step k from s_k to s_k+1 that crosses the end, as a fresh flight has it
-                k, s0, s1 = mark
-                x = s
-                for _ in range(k):
-                    x = fast.rk4(x, fast.h)
-                assert x == s0 and fast.rk4(x, fast.h) == s1 and s0[1] < -params.half_length <= s1[1]
-    assert events > 300
+            fast = bm._outgoing_free(bm._Flight(params, w, table=False), s, 3.0, want_net, -params.half_length)
+            slow = _free_flight_per_step(bm._Flight(params, w, table=False), s, 3.0, want_net, -params.half_length)
+            assert repr(fast) == repr(slow)
+            events += fast[1] is not None
+            marks += fast[2] is not None
+    assert events > 300 and marks > 100
 
 
 def test_the_table_end_check_from_the_shootings_flight_is_a_fresh_one():
