@@ -7,7 +7,7 @@ interest in the step) and hand back at the first step that does, which ball_mode
 Python code as before. Each loop does the same operations in the same order as ball_model's
 `_Flight._rk4_mag` / `_rk4_drag` and the spin decay, in IEEE double precision without reassociation or
 fused multiply-adds (numba's default, no fastmath), so a flight is the same bit for bit
-(tests/unit/test_planner_flight_kernels.py holds them against the Python forms).
+(tests/unit/test_planner_fast_paths.py holds them against the Python forms).
 
 Each loop is compiled for its one signature when this module is imported: once per machine into numba's
 cache beside this file (a few seconds), then loaded from it (a tenth of a second), so that no flight at
@@ -20,6 +20,19 @@ import math
 
 from numba import njit
 
+
+def _compiled(signature: str | None = None, **options):
+    """numba.njit with numba's on-disk cache, or without it where there is no place to keep one (the source
+    and the user's cache folder read-only: compiled afresh in each process, a second or two at import)."""
+    args = (signature,) if signature else ()
+
+    def wrap(fn):
+        try:
+            return njit(*args, cache=True, **options)(fn)
+        except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+            return njit(*args, **options)(fn)
+    return wrap
+
 #: free_steps' stops: the n steps taken; the next step crosses y = stop_y downward (not taken); the last
 #: step taken ended below floor_z; the next step may touch the table (not taken: ball_model's step() takes it)
 DONE, CROSSING_NEXT, BELOW_FLOOR, CONTACT_NEXT = 0, 1, 2, 3
@@ -28,7 +41,7 @@ DONE, CROSSING_NEXT, BELOW_FLOOR, CONTACT_NEXT = 0, 1, 2, 3
 EVENT, FELL, OUT_OF_STEPS = 0, 1, 2
 
 
-@njit(cache=True, inline="always")
+@_compiled(inline="always")
 def _rk4(px, py, pz, vx, vy, vz, h, kd, g, mag, mx, my, mz):  # noqa: PLR0913 -- the state and the law, unpacked
     """One RK4 step: ball_model's _rk4_mag (mag) or _rk4_drag, operation for operation."""
     hh = 0.5 * h
@@ -70,8 +83,8 @@ def _rk4(px, py, pz, vx, vy, vz, h, kd, g, mag, mx, my, mz):  # noqa: PLR0913 --
             vz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z))
 
 
-@njit("Tuple((int64, int64, float64))(float64[::1], float64[::1], float64[::1], float64, float64[::1], boolean, "
-      "int64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True)
+@_compiled("Tuple((int64, int64, float64))(float64[::1], float64[::1], float64[::1], float64, float64[::1], boolean, "
+           "int64, float64, float64, float64[:, ::1], float64[:, ::1])")
 def free_steps(s, w, mw, wn, law, table, n, stop_y, floor_z, out_s, out_w):  # noqa: PLR0913
     """Up to n free steps of a spinning ball with its spin decay: _Flight.steps' fast path.
 
@@ -117,8 +130,8 @@ def free_steps(s, w, mw, wn, law, table, n, stop_y, floor_z, out_s, out_w):  # n
     return k, stop, wn
 
 
-@njit("Tuple((int64, int64, float64))(float64[::1], float64[::1], boolean, float64[::1], int64, float64, boolean, "
-      "boolean, float64, float64, float64[::1])", cache=True)
+@_compiled("Tuple((int64, int64, float64))(float64[::1], float64[::1], boolean, float64[::1], int64, float64, boolean, "
+           "boolean, float64, float64, float64[::1])")
 def free_to_event(s, mw, mag, law, n, elapsed, want_net, want_land, watch_y, floor_z, s1):  # noqa: PLR0913
     """Free steps (no table, constant spin) up to the first step with an event: _outgoing_free's loop.
 

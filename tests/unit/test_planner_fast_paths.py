@@ -595,3 +595,27 @@ def test_the_hitting_point_is_predicted_only_when_the_machine_reads_it():
             answers.append(out)
         assert answers[0] == answers[1]
     assert skipped > 40
+
+
+def test_the_compiled_loops_compile_without_a_cache_where_none_can_be_kept(tmp_path):
+    """A read-only install with no writable cache folder: numba refuses cache=True ("no locator available");
+    the loops are then compiled for the process instead of failing the planner's import."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    source = Path(bm.__file__).with_name("flight_kernels.py")
+    (tmp_path / "fk_copy.py").write_text(source.read_text())
+    script = (
+        "import numba.core.caching as c\n"
+        "def refuse(self, *a, **k):\n"
+        "    raise RuntimeError('cannot cache function: no locator available')\n"
+        "c.FunctionCache.__init__ = refuse\n"
+        "import numpy as np, fk_copy as fk\n"
+        "s = np.array([0.0, -1.0, 0.3, 0.0, 5.0, 1.0])\n"
+        "print(fk.free_to_event(s, np.zeros(3), False, np.array([0.002, 0.1, 9.81, 0.02]), 10, 0.0, True, True,"
+        " -np.inf, -1.0, np.empty(6)))\n")
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "(10, 2, 0.020000000000000004)"
+    assert not list(tmp_path.glob("**/*.nbi"))  # nothing cached
