@@ -314,6 +314,15 @@ class Service:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
+    def subscribe_ring(self, key: str, capacity: int) -> RingSubscription:
+        """The newest `capacity` payloads on `key`, kept by Zenoh itself until taken (`take()`): no Python runs
+        per message, for a fast stream that its consumer reads only now and then (the planner takes the
+        driver's 500 Hz arm states at each 60 Hz observation). Older payloads beyond `capacity` are dropped."""
+        subscription = RingSubscription(self, key, self.session.declare_subscriber(
+            key, zenoh.handlers.RingChannel(capacity)))
+        self._declared.append(subscription.subscriber)
+        return subscription
+
     # ---- counters and logs -----------------------------------------------------------------------------
     def is_alive(self, service: str) -> bool:
         """Whether `service` holds its liveliness token tt/alive/<service> (the service's LivelinessWatch)."""
@@ -366,6 +375,23 @@ def query_counters(session: zenoh.Session, service: str, timeout_s: float = 2.0)
             msg = decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
             return dict(msg.counters)
     raise TimeoutError(f"no reply from service {service!r} within {timeout_s} s")
+
+
+class RingSubscription:
+    """What `Service.subscribe_ring` returns: the payloads that came since the last `take()`, oldest first."""
+
+    def __init__(self, service: Service, key: str, subscriber: Any) -> None:
+        self.subscriber = subscriber
+        self._service = service
+        self._count_in = counter_name(key, "in")
+
+    def take(self) -> list[bytes]:
+        payloads = []
+        while (sample := self.subscriber.try_recv()) is not None:
+            payloads.append(sample.payload.to_bytes())
+        if payloads:
+            self._service.count(self._count_in, len(payloads))
+        return payloads
 
 
 def set_thread_priority(priority: int) -> str | None:

@@ -35,6 +35,7 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import msgpack
 import numpy as np
@@ -57,38 +58,34 @@ IDLE_STATUS_S = 0.5
 UPSTREAM = ("vision", "sim_bridge")
 #: Lockstep: after this long [s] (wall) without the state of a frame's tick, check the driver's token.
 DRIVER_CHECK_S = 0.2
+#: [s] lockstep: how often a wait for a tick's state looks for it again (the ring subscription wakes nobody)
+LOCKSTEP_STATE_POLL_S = 0.0005
 
 
 _STATE_ERRORS = counter_name(keys.WAM_STATE, "decode_errors")
 
 
+ARM_STATES_KEPT = 2000  #: 4 s of control ticks
+
+
 class ArmStates:
     """The driver's recent WamStates as payloads in stamp order, decoded only when used.
 
-    push() is all the subscriber's callback does. The reader (the main thread, holding `cond`) takes the
-    new payloads in with their stamps (take_in), and at_or_before() decodes and validates the one it
-    returns. Stamps that go back (a restarted sim_bridge: a new epoch) start the buffer afresh.
+    `source()` gives the payloads that came since its last call (Service.subscribe_ring's take: Zenoh keeps
+    them, no Python runs per state). The reader (the main thread) takes them in with their stamps
+    (take_in), and at_or_before() decodes and validates the one it returns. Stamps that go back (a restarted
+    sim_bridge: a new epoch) start the buffer afresh.
     """
 
-    def __init__(self, service: Service, maxlen: int = 2000) -> None:  # 4 s of ticks
+    def __init__(self, service: Service, source: Callable[[], list[bytes]], maxlen: int = ARM_STATES_KEPT) -> None:
         self.service = service
-        self.cond = threading.Condition()
-        self.notify = False  # lockstep: push() wakes a reader waiting for a tick's state
-        self._pending: deque[bytes] = deque()
+        self._source = source
         self._stamps: deque[int] = deque(maxlen=maxlen)
         self._items: deque[bytes | WamState] = deque(maxlen=maxlen)  # payload, or its decoded state once used
 
-    def push(self, _key: str, payload: bytes) -> None:
-        self._pending.append(payload)  # deque.append is atomic: no lock unless a reader may be waiting
-        if self.notify:
-            with self.cond:
-                self.cond.notify_all()
-
     def take_in(self) -> None:
-        """Move the pushed payloads into the buffer with their stamps (call holding cond)."""
-        pending = self._pending
-        while pending:
-            payload = pending.popleft()
+        """Move the payloads that came since the last call into the buffer with their stamps."""
+        for payload in self._source():
             try:
                 stamp = msgpack.unpackb(payload).get("stamp_ns")
             except Exception:  # noqa: BLE001 -- untrusted bytes: whatever msgpack raises means "not a state"
@@ -167,9 +164,9 @@ class PlannerNode:
         self.core = PlannerCore(config, load_arm_model(node_config.model_path),
                                 np.random.default_rng(node_config.seed))
         self._observations: queue.Queue[BallObservation] = queue.Queue()
-        self._states = ArmStates(service)
-        self._states.notify = lockstep
-        self._states_cond = self._states.cond
+        # the states stay in Zenoh until an observation takes them in: 500 a second, no callback for each
+        self._states = ArmStates(service, service.subscribe_ring(keys.WAM_STATE, ARM_STATES_KEPT).take)
+        self._states_cond = threading.Condition()  # lockstep: a wait for a tick's state, woken by SimStatus
         self._pub_traj = service.publisher(keys.PLANNER_TRAJECTORY, block=True)
         self._pub_status = service.publisher(keys.PLANNER_STATUS, block=True)
         self._last_stage = ""
@@ -178,7 +175,6 @@ class PlannerNode:
         self._missing: tuple[str, ...] = ()  # UPSTREAM services without a token, as the last idle status said
         self._seen: set[str] = set()
         service.subscribe(keys.VISION_BALL, lambda _k, m: self._observations.put(m))
-        service.subscribe_payloads(keys.WAM_STATE, self._states.push)
         self._driver_missing = False  # lockstep: sim_bridge steps on without the driver (its SimStatus)
         if lockstep:
             service.subscribe(keys.SIM_STATUS, self._on_sim_status)
@@ -216,7 +212,7 @@ class PlannerNode:
                         self.service.count("frames_without_driver_state")
                         return states.newest(), states.newest_ns
                     check_at = time.monotonic() + DRIVER_CHECK_S
-                self._states_cond.wait(min(remaining, 0.1))
+                self._states_cond.wait(min(remaining, LOCKSTEP_STATE_POLL_S))
 
     def _note_missing(self, missing: tuple[str, ...]) -> None:
         """Log once per change which upstream services are missing and which came back."""

@@ -31,11 +31,21 @@ def _state(stamp_ns: int, tag: float = 0.0) -> WamState:
     return WamState(stamp_ns=stamp_ns, q=z, qd=z, tau=z, q_desired=np.full(7, tag), tracking_error=z)
 
 
+def _buffer(counts: _Counts, payloads: list[bytes]) -> ArmStates:
+    """An ArmStates whose source gives `payloads` once, as Service.subscribe_ring's take() would."""
+    pending = list(payloads)
+
+    def take() -> list[bytes]:
+        out = pending[:]
+        pending.clear()
+        return out
+
+    return ArmStates(counts, take)  # type: ignore[arg-type]  # only count and warning_limited are used
+
+
 def _filled(states: list[WamState]) -> tuple[ArmStates, _Counts]:
     counts = _Counts()
-    buf = ArmStates(counts)  # type: ignore[arg-type]  # only count and warning_limited are used
-    for s in states:
-        buf.push(keys.WAM_STATE, encode(s))
+    buf = _buffer(counts, [encode(s) for s in states])
     buf.take_in()
     return buf, counts
 
@@ -66,10 +76,8 @@ def test_bad_payloads_are_dropped_and_counted():
     good = [_state(k * CONTROL_PERIOD_NS, tag=k) for k in range(5)]
     bad_values = encode(_state(5 * CONTROL_PERIOD_NS)).replace(b"q_desired", b"q_desirex")  # stamp ok, fields not
     counts = _Counts()
-    buf = ArmStates(counts)  # type: ignore[arg-type]
-    for payload in (encode(good[0]), b"\xc1 not msgpack", encode(good[1]), b"\x93\x01\x02\x03",  # a list, no map
-                    encode(good[2]), encode(good[3]), encode(good[4]), bad_values):
-        buf.push(keys.WAM_STATE, payload)
+    buf = _buffer(counts, [encode(good[0]), b"\xc1 not msgpack", encode(good[1]), b"\x93\x01\x02\x03",  # a list
+                           encode(good[2]), encode(good[3]), encode(good[4]), bad_values])
     buf.take_in()
     errors = counter_name(keys.WAM_STATE, "decode_errors")
     assert counts.counts[errors] == 2  # caught by the stamp read

@@ -98,6 +98,33 @@ def test_a_direct_subscriber_runs_on_the_network_thread_and_counts_as_the_defaul
     assert threading.get_ident() not in threads and threads <= service_module._KEPT_THREAD_STATES
 
 
+def test_a_ring_subscription_keeps_the_newest_payloads_until_taken_and_counts_them(pair):
+    """Service.subscribe_ring (the planner's 500 Hz arm states): no handler runs per message; take() gives what
+    came since the last take, oldest first, at most `capacity` of the newest, and counts them as received."""
+    a, b = pair
+    receiver = Service("planner", BusConfig(), session=b)
+    ring = receiver.subscribe_ring(keys.WAM_STATE, capacity=50)
+    pub = a.declare_publisher(keys.WAM_STATE)
+    assert _wait(lambda: bool(pub.matching_status.matching))
+    assert ring.take() == []
+    for k in range(30):
+        pub.put(b"%d" % k)
+    got: list[bytes] = []
+    assert _wait(lambda: got.extend(ring.take()) or len(got) == 30)
+    assert got == [b"%d" % k for k in range(30)] and ring.take() == []
+    marks: list[int] = []
+    receiver.subscribe(keys.SIM_WAM_TORQUE, lambda _k, m: marks.append(m.seq))
+    mark = a.declare_publisher(keys.SIM_WAM_TORQUE)
+    assert _wait(lambda: bool(mark.matching_status.matching))
+    for k in range(30, 200):  # more than the ring holds before the next take: the oldest are dropped
+        pub.put(b"%d" % k)
+    # a message on another key after them, over the same link: once it is in, so are they
+    mark.put(codec.encode(JointTorque(stamp_ns=1, seq=1, tau=np.zeros(7), brake=True)))
+    assert _wait(lambda: marks == [1])
+    assert ring.take() == [b"%d" % k for k in range(150, 200)]
+    assert receiver.counters()[counter_name(keys.WAM_STATE, "in")] == 30 + 50
+
+
 def test_freeze_heap_takes_the_start_up_heap_out_of_the_collectors_passes():
     """What run_node does before a node runs: afterwards a full collection has nothing of the start-up heap to
     scan (it took ~80 ms per pass in a service, enough to stall the realtime world loop)."""
