@@ -31,12 +31,14 @@ Model:
   floor only ends predictions.
 
 Integration is classical RK4 with a fixed step (``params.dt``, 2 ms). The single-ball integrator works
-on Python floats, not numpy: for one ball it measured about 13x faster (2 us against 26 us per step),
-which is what keeps a 1 s prediction at about 1 ms; without the Magnus term the step is inlined (the same
-operations, half the calls). ``propagate_with_jacobian`` steps the state on floats and evaluates the
-RK4 variational equations of all its steps in one batch of numpy operations (the same numbers as the
-per-step form, a quarter of the time). ``acceleration`` is the vectorised numpy form of the law for
-callers with many velocities at once.
+on Python floats, not numpy: for one ball it measured about 13x faster (2 us against 26 us per step);
+without the Magnus term the step is inlined (the same operations, half the calls). The runs of steps that
+need no decision (no table contact possible, no event) are compiled loops (``flight_kernels``: the same
+operations in the same order, bit for bit): a 1 s prediction of a spinning ball with its bounce took
+1.1 ms before them and 0.2-0.3 ms with them, most of that now the states handed back as tuples.
+``propagate_with_jacobian`` steps the state on floats and evaluates the RK4 variational equations of all
+its steps in one batch of numpy operations (the same numbers as the per-step form, a quarter of the
+time). ``acceleration`` is the vectorised numpy form of the law for callers with many velocities at once.
 """
 
 from __future__ import annotations
