@@ -177,6 +177,15 @@ BALL_TRUTH = FlatCodec(BallTruth)
 PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 5_000_000_000, 60_000_000_000  # 5 s: ~2500 samples a hop
 
 
+def plan_times_ms(planner: dict[str, int]) -> dict[str, float | int] | None:
+    """The planner's updates that sent a trajectory, from its counters: mean wall time and CPU [ms], n."""
+    n = planner.get("trajectories", 0)
+    if not n or "trajectory_planning_us" not in planner:
+        return None
+    return {"wall": planner["trajectory_planning_us"] / n / 1e3,
+            "cpu": planner.get("trajectory_planning_cpu_us", 0) / n / 1e3, "n": n}
+
+
 class Collector:
     """Listens to the bus during a multi-process run and builds the per-ball records and timings."""
 
@@ -476,7 +485,8 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                                        "slipped_s": sim_counters.get("realtime_slipped_us", 0) / 1e6,
                                        "driver_stale_state_recoveries":
                                            counters["wam_driver"].get("stale_state_recoveries", 0),
-                                       "frame_to_trajectory_ms": collector.trajectory_latency()}
+                                       "frame_to_trajectory_ms": collector.trajectory_latency(),
+                                       "plan_ms": plan_times_ms(counters["planner"])}
                           if args.mode == "realtime" else None,
                           # where a lockstep run's wall time goes: sim_bridge blocked on each barrier
                           "lockstep": {"wall_s": wall,

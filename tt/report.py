@@ -512,6 +512,10 @@ def _report_md(s: dict[str, Any], plots: dict[str, str], balls: list[dict[str, A
     elif s.get("lockstep"):
         lines.append("- frame -> trajectory at the driver: not measured in lockstep (sim time does not follow the "
                      "wall clock there; the configured latencies stand for it)")
+    if rt and rt.get("plan_ms"):  # the planner's own counters: the largest stage of frame -> trajectory
+        pm = rt["plan_ms"]
+        lines.append(f"- planner, an update that sent a trajectory: mean {pm['wall']:.2f} ms of wall time, "
+                     f"{pm['cpu']:.2f} ms of CPU ({pm['n']} updates)")
     le = s["landing_error_to_target_m"]
     if le["median"] is not None:
         lines.append(f"- landing point to target: median {100 * le['median']:.1f} cm, p95 {100 * le['p95']:.1f} cm "

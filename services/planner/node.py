@@ -279,9 +279,13 @@ class PlannerNode:
                 core.on_arm_state(state.stamp_ns, state.q_desired, np.zeros(7))
             if not self.lockstep and newest_ns >= 0:
                 core.on_clock(newest_ns)  # the latest known time: the newest arm state
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.thread_time()
             outputs = core.on_observation(obs.stamp_ns, obs.p_WB)
-            s.count("planning_us", int(1e6 * (time.perf_counter() - started)))
+            wall_us = int(1e6 * (time.perf_counter() - started))
+            s.count("planning_us", wall_us)
+            if any(isinstance(out, JointTrajectory) for out in outputs):  # the plans, timed on their own
+                s.count("trajectory_planning_us", wall_us)
+                s.count("trajectory_planning_cpu_us", int(1e6 * (time.thread_time() - started_cpu)))
             trajectory_seq = None
             for out in outputs:
                 if isinstance(out, JointTrajectory):

@@ -26,6 +26,19 @@ def test_the_listener_keeps_one_latency_per_trajectory():
     assert Collector().trajectory_latency() == {"median": None, "p99": None, "n": 0}
 
 
+def test_the_plan_times_come_from_the_planners_counters():
+    from tt.bench import plan_times_ms
+
+    assert plan_times_ms({"trajectories": 4, "trajectory_planning_us": 22_000, "trajectory_planning_cpu_us": 18_000}) \
+        == {"wall": 5.5, "cpu": 4.5, "n": 4}
+    assert plan_times_ms({"trajectories": 0}) is None and plan_times_ms({}) is None
+    base = summarize([], {"mode": "realtime"})
+    realtime = {**base, "realtime": {"ticks": 1000, "driver_deadline_misses": 1, "slips": 0,
+                                     "plan_ms": {"wall": 5.5, "cpu": 4.5, "n": 4}}}
+    assert "- planner, an update that sent a trajectory: mean 5.50 ms of wall time, 4.50 ms of CPU (4 updates)" \
+        in _report_md(realtime, {})
+
+
 def test_report_line_in_realtime_and_in_lockstep():
     base = summarize([], {"mode": "realtime"})
     realtime = {**base, "realtime": {"ticks": 1000, "driver_deadline_misses": 1, "slips": 0,
