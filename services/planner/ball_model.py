@@ -1034,9 +1034,9 @@ def _outgoing_free(
     elapsed = 0.0
     n = math.ceil(t_max / h)
     k = 0
-    at, after, mw, law = np.array(s), np.empty(6), np.array(fl.mw), fl.law[[0, 1, 2, 4]]
+    at, after, mw = np.array(s), np.empty(6), np.array(fl.mw)
     while k < n:
-        taken, stop, elapsed = fk.free_to_event(at, mw, fl.mag, law, n - k, elapsed, net is None, land is None,
+        taken, stop, elapsed = fk.free_to_event(at, mw, fl.mag, fl.law, n - k, elapsed, net is None, land is None,
                                                 watch_y if mark is None else -math.inf, floor, after)
         k += taken
         if stop != fk.EVENT:

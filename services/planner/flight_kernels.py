@@ -42,38 +42,25 @@ EVENT, FELL, OUT_OF_STEPS = 0, 1, 2
 
 
 @_compiled(inline="always")
+def _acc(vx, vy, vz, kd, g, mag, mx, my, mz):  # noqa: PLR0913 -- the velocity and the law, unpacked
+    """The law's acceleration [m/s^2] at velocity v: ball_model's inlined acc(), operation for operation."""
+    c = -kd * math.sqrt(vx * vx + vy * vy + vz * vz)
+    if mag:
+        return c * vx + (my * vz - mz * vy), c * vy + (mz * vx - mx * vz), c * vz - g + (mx * vy - my * vx)
+    return c * vx, c * vy, c * vz - g
+
+
+@_compiled(inline="always")
 def _rk4(px, py, pz, vx, vy, vz, h, kd, g, mag, mx, my, mz):  # noqa: PLR0913 -- the state and the law, unpacked
     """One RK4 step: ball_model's _rk4_mag (mag) or _rk4_drag, operation for operation."""
     hh = 0.5 * h
-    c = -kd * math.sqrt(vx * vx + vy * vy + vz * vz)
-    if mag:
-        a1x, a1y, a1z = c * vx + (my * vz - mz * vy), c * vy + (mz * vx - mx * vz), c * vz - g + (mx * vy - my * vx)
-    else:
-        a1x, a1y, a1z = c * vx, c * vy, c * vz - g
+    a1x, a1y, a1z = _acc(vx, vy, vz, kd, g, mag, mx, my, mz)
     v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
-    c = -kd * math.sqrt(v2x * v2x + v2y * v2y + v2z * v2z)
-    if mag:
-        a2x = c * v2x + (my * v2z - mz * v2y)
-        a2y = c * v2y + (mz * v2x - mx * v2z)
-        a2z = c * v2z - g + (mx * v2y - my * v2x)
-    else:
-        a2x, a2y, a2z = c * v2x, c * v2y, c * v2z - g
+    a2x, a2y, a2z = _acc(v2x, v2y, v2z, kd, g, mag, mx, my, mz)
     v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
-    c = -kd * math.sqrt(v3x * v3x + v3y * v3y + v3z * v3z)
-    if mag:
-        a3x = c * v3x + (my * v3z - mz * v3y)
-        a3y = c * v3y + (mz * v3x - mx * v3z)
-        a3z = c * v3z - g + (mx * v3y - my * v3x)
-    else:
-        a3x, a3y, a3z = c * v3x, c * v3y, c * v3z - g
+    a3x, a3y, a3z = _acc(v3x, v3y, v3z, kd, g, mag, mx, my, mz)
     v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
-    c = -kd * math.sqrt(v4x * v4x + v4y * v4y + v4z * v4z)
-    if mag:
-        a4x = c * v4x + (my * v4z - mz * v4y)
-        a4y = c * v4y + (mz * v4x - mx * v4z)
-        a4z = c * v4z - g + (mx * v4y - my * v4x)
-    else:
-        a4x, a4y, a4z = c * v4x, c * v4y, c * v4z - g
+    a4x, a4y, a4z = _acc(v4x, v4y, v4z, kd, g, mag, mx, my, mz)
     h6 = h / 6.0
     return (px + h6 * (vx + 2.0 * (v2x + v3x) + v4x),
             py + h6 * (vy + 2.0 * (v2y + v3y) + v4y),
@@ -136,13 +123,13 @@ def free_to_event(s, mw, mag, law, n, elapsed, want_net, want_land, watch_y, flo
     """Free steps (no table, constant spin) up to the first step with an event: _outgoing_free's loop.
 
     s (6,): the state, advanced in place over the steps taken; mw (3,): k_M w; mag: with the Magnus term
-    (else the drag-only law, _rk4_drag's operations); law (4,): h [s], kd [1/m], g [m/s^2], the radius r
-    [m]; elapsed [s]: the flight time at s, summed step by step as _outgoing_free does. An event is the net
+    (else the drag-only law, _rk4_drag's operations); law (7,): as free_steps' (h, kd, g and r used);
+    elapsed [s]: the flight time at s, summed step by step as _outgoing_free does. An event is the net
     plane y = 0 crossed upward (want_net), the centre's descent through z = r (want_land), or the plane
     y = watch_y crossed upward (-inf: none). Returns (steps taken, stop, elapsed after them) with stop one
     of EVENT (the event step's end state in s1, the step not taken), FELL, OUT_OF_STEPS.
     """
-    h, kd, g, r = law[0], law[1], law[2], law[3]
+    h, kd, g, r = law[0], law[1], law[2], law[4]
     mx, my, mz = mw[0], mw[1], mw[2]
     px, py, pz, vx, vy, vz = s[0], s[1], s[2], s[3], s[4], s[5]
     k = 0

@@ -281,11 +281,8 @@ class PlannerNode:
                 core.on_clock(newest_ns)  # the latest known time: the newest arm state
             started, started_cpu = time.perf_counter(), time.thread_time()
             outputs = core.on_observation(obs.stamp_ns, obs.p_WB)
-            wall_us = int(1e6 * (time.perf_counter() - started))
+            wall_us, cpu_us = int(1e6 * (time.perf_counter() - started)), int(1e6 * (time.thread_time() - started_cpu))
             s.count("planning_us", wall_us)
-            if any(isinstance(out, JointTrajectory) for out in outputs):  # the plans, timed on their own
-                s.count("trajectory_planning_us", wall_us)
-                s.count("trajectory_planning_cpu_us", int(1e6 * (time.thread_time() - started_cpu)))
             trajectory_seq = None
             for out in outputs:
                 if isinstance(out, JointTrajectory):
@@ -298,8 +295,10 @@ class PlannerNode:
                     if status.stage != self._last_stage:
                         s.info("stage", stage=status.stage, reason=status.reason)
                         self._last_stage = status.stage
-            if trajectory_seq is not None:
+            if trajectory_seq is not None:  # the updates that sent a trajectory, timed on their own
                 s.count("trajectories")
+                s.count("trajectory_planning_us", wall_us)
+                s.count("trajectory_planning_cpu_us", cpu_us)
 
 
 def main(argv: list[str] | None = None) -> int:

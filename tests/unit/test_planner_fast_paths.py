@@ -613,8 +613,8 @@ def test_the_compiled_loops_compile_without_a_cache_where_none_can_be_kept(tmp_p
         "c.FunctionCache.__init__ = refuse\n"
         "import numpy as np, fk_copy as fk\n"
         "s = np.array([0.0, -1.0, 0.3, 0.0, 5.0, 1.0])\n"
-        "print(fk.free_to_event(s, np.zeros(3), False, np.array([0.002, 0.1, 9.81, 0.02]), 10, 0.0, True, True,"
-        " -np.inf, -1.0, np.empty(6)))\n")
+        "print(fk.free_to_event(s, np.zeros(3), False, np.array([0.002, 0.1, 9.81, 0.0, 0.02, 0.76, 1.37]), 10, 0.0,"
+        " True, True, -np.inf, -1.0, np.empty(6)))\n")
     out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "(10, 2, 0.020000000000000004)"
