@@ -75,7 +75,7 @@ if TYPE_CHECKING:
 
 CALIBRATION_PERIOD_NS = 1_000_000_000
 #: The two messages of every tick, packed from their values (the same bytes as encoding the message).
-ARM_STATE, BALL_TRUTH = FlatCodec(ArmState), FlatCodec(BallTruth)
+ARM_STATE, BALL_TRUTH, JOINT_TORQUE = FlatCodec(ArmState), FlatCodec(BallTruth), FlatCodec(JointTorque)
 #: Realtime: with no torque for this long the simulated arm's brakes engage [ns].
 BRAKE_AFTER_NS = 50_000_000
 #: Realtime: a tick is stepped this long before the end of its wall window [ns] (a step and its
@@ -139,7 +139,8 @@ class _Inbox:
         self.alive: frozenset[str] | None = None  # the WATCHED services holding their token (None: not looked yet)
         self._absent_looks: Counter[str] = Counter()
 
-    def on_torque(self, _key: str, msg: JointTorque) -> None:
+    def on_torque(self, _key: str, msg: JointTorque | Any) -> None:
+        """A JointTorque, or its values (FlatCodec(JointTorque).unpack: the same fields, tau a list)."""
         tau = None if msg.brake else np.asarray(msg.tau)
         with self.cond:
             self.torques[msg.seq] = tau
@@ -327,7 +328,9 @@ class SimBridge:
         self._pub_frame = {c: s.publisher(keys.camera_frame_key(c), block=lockstep) for c in cams}
         self._pub_calib = {c: s.publisher(keys.camera_calibration_key(c), block=True) for c in cams}
         self._pub_status = s.publisher(keys.SIM_STATUS, block=True)
-        s.subscribe(keys.SIM_WAM_TORQUE, self.inbox.on_torque)
+        # the driver's answer to every tick (500 Hz): decoded to its values and taken in on the network thread
+        # that received it, without a hand-over to a callback thread per message
+        s.subscribe(keys.SIM_WAM_TORQUE, self.inbox.on_torque, direct=True, decoder=JOINT_TORQUE.unpack)
         s.subscribe(keys.PLANNER_STATUS, self.inbox.on_planner_status)
         s.subscribe(keys.SIM_SERVE, self.inbox.on_serve)
         if config.pucks_dir:  # the arm also as simulated WAM pucks on a CAN bus (sim_bridge/pucks.py)

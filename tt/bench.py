@@ -172,6 +172,8 @@ def ball_printer(total: int) -> Callable[[int, str], None]:
 LISTENER = "tt bench (listener)"
 #: The ball truth's values without a Message (the listener gets 500 a second).
 BALL_TRUTH = FlatCodec(BallTruth)
+#: Ball truth kept between two takes: 20 s of ticks, where a take comes at least every 50 ms of wall time.
+TRUTH_RING = 10_000
 
 #: The timing probes listen for at least this much sim time, and at most this much [ns].
 PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 5_000_000_000, 60_000_000_000  # 5 s: ~2500 samples a hop
@@ -194,7 +196,8 @@ class Collector:
         #: realtime: no frame probe (two 230 KB frames at 60 Hz through the router and this listener cost the
         #: machine more than the figure is worth); an observation's age from stamps stands in for that hop
         self.realtime = realtime
-        self._clock: tuple[int, int] | None = None  # (newest ball truth stamp, its wall arrival) [ns]
+        self._clock: tuple[int, int] | None = None  # (newest tick's stamp, its wall arrival) [ns], while probing
+        self._truth_ring: Any = None  # the ball truth's Zenoh ring (attach)
         self.observation_age_ms: list[float] = []
         self.records: dict[int, BallRecord] = {}
         self.decided: list[int] = []
@@ -221,12 +224,12 @@ class Collector:
 
         records = declare(((keys.SIM_OUTCOME, self._on_outcome), (keys.PLANNER_STATUS, self._on_status),
                            (keys.VISION_BALL, self._on_observation), (keys.WAM_STATUS, self._on_wam_status)))
-        # the ball truth comes every tick (500 Hz): decoded to its values (FlatCodec, the same checks) on the
-        # network thread that received it, without a hand-over to a callback thread per message
+        # the ball truth comes every tick (500 Hz): kept by Zenoh in a ring until taken (`take_truth`), before
+        # every other message and by the progress loop, so that no Python runs per tick for it
         import zenoh
 
-        records.append(session.declare_subscriber(keys.SIM_BALL_TRUTH, zenoh.handlers.Callback(
-            self._wrap(self._on_truth, decoder=BALL_TRUTH.unpack, on_network_thread=True), indirect=False)))
+        self._truth_ring = session.declare_subscriber(keys.SIM_BALL_TRUTH, zenoh.handlers.RingChannel(TRUTH_RING))
+        records.append(self._truth_ring)
         probes = declare(((keys.WAM_STATE, self._on_wam_state), (keys.SIM_WAM_STATE, self._on_tick),
                           (keys.SIM_WAM_TORQUE, self._on_torque)))
         return records, probes
@@ -250,18 +253,26 @@ class Collector:
                     if self.records[b].outcome == "returned" and self.records[b].racket_contact_ns), None)
         return elapsed >= min_sim_ns and hit is not None and self.sim_ns > hit + 1_000_000_000
 
-    def _wrap(self, fn, decoder=None, on_network_thread=False):
-        """A callback that decodes the sample and hands it to `fn` with its arrival time; a message that does
-        not decode, or that `fn` cannot use, is dropped and counted (`drops`), never a traceback."""
+    def _wrap(self, fn):
+        """A callback that decodes the sample and hands it to `fn` with its arrival time, after the ball truth
+        that came before it (`take_truth`); a message that does not decode, or that `fn` cannot use, is
+        dropped and counted (`drops`), never a traceback."""
         def use(msg):
             now = time.monotonic_ns()
             with self.lock:
+                self.take_truth()
                 fn(msg, now)
-        return self.drops.handler(use, decoder, on_network_thread)
+        return self.drops.handler(use)
 
-    def _on_truth(self, m, now):
-        if m.stamp_ns > self.sim_ns:
-            self._clock = (m.stamp_ns, now)
+    def take_truth(self) -> None:
+        """Take in the ball truth that Zenoh has kept since the last call, oldest first (call with the lock
+        held): every tick's state of the ball, so that the messages after it go to the ball in play."""
+        if self._truth_ring is None:
+            return
+        while (sample := self._truth_ring.try_recv()) is not None:
+            self.drops.use(keys.SIM_BALL_TRUTH, sample.payload.to_bytes(), self._on_truth, BALL_TRUTH.unpack)
+
+    def _on_truth(self, m):
         self.sim_ns = max(self.sim_ns, m.stamp_ns)
         if self.sim0_ns is None:
             self.sim0_ns = m.stamp_ns
@@ -320,6 +331,8 @@ class Collector:
 
     def _on_tick(self, m, now):
         self.arrivals["tick"][m.seq] = now
+        if m.stamp_ns > (self._clock or (-1, 0))[0]:  # tick k goes out at wall time t_k: sim time now
+            self._clock = (m.stamp_ns, now)
 
     def _on_torque(self, m, now):
         self.arrivals["torque"][m.seq] = now
@@ -433,6 +446,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                 frame_probe = collector.attach_frame_probe(session)
                 probes.append(frame_probe)
             with collector.lock:
+                collector.take_truth()
                 decided = [b for b in collector.decided
                            if count_bad_serves or collector.records[b].outcome != "bad_serve"]
                 if sim0 is None and collector.sim_ns:
@@ -463,6 +477,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
             except TimeoutError:
                 counters[name] = {}
         with collector.lock:
+            collector.take_truth()
             sim_s = (collector.sim_ns - sim0) / 1e9
             records = [collector.records[b] for b in collector.decided]
             ticks = counters["sim_bridge"].get("tt_sim_wam_state_out", 0)

@@ -58,15 +58,20 @@ class Drops:
         def on(sample: Any) -> None:
             if on_network_thread:
                 keep_thread_state()
-            key = str(sample.key_expr)
-            try:
-                payload = sample.payload.to_bytes()
-                msg = keys.decode(key, payload) if decoder is None else decoder(payload)
-            except (DecodeError, ValueError, KeyError, RecursionError) as exc:
-                self.drop(key, f"{type(exc).__name__}: {exc}")
-                return
-            try:
-                fn(msg)
-            except (ValueError, TypeError, KeyError, AttributeError) as exc:  # decoded, but not what it said
-                self.drop(key, f"{type(exc).__name__}: {exc}")
+            self.use(str(sample.key_expr), sample.payload.to_bytes(), fn, decoder)
         return on
+
+    def use(self, key: str, payload: bytes, fn: Callable[[Any], None],
+            decoder: Callable[[bytes], Any] | None = None) -> None:
+        """Decode `payload` of `key` (or with `decoder`) and pass the message to `fn`; what does not decode, or
+        what `fn` cannot use, is dropped and counted. For a callback (`handler`) and for payloads taken from a
+        Zenoh ring alike."""
+        try:
+            msg = keys.decode(key, payload) if decoder is None else decoder(payload)
+        except (DecodeError, ValueError, KeyError, RecursionError) as exc:
+            self.drop(key, f"{type(exc).__name__}: {exc}")
+            return
+        try:
+            fn(msg)
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:  # decoded, but not what it said
+            self.drop(key, f"{type(exc).__name__}: {exc}")

@@ -147,7 +147,7 @@ def test_the_multi_process_listener_keeps_the_planners_statuses_of_the_ball_in_p
 
     c = Collector()
     c._on_truth(BallTruth(stamp_ns=2 * MS, ball_id=1, p_WB=np.array([0.0, 1.6, 0.3]), v_WB=np.array([0.0, -6.0, 0.0]),
-                          w_WB=np.array([50.0, 0.0, 0.0]), in_play=True), 0)
+                          w_WB=np.array([50.0, 0.0, 0.0]), in_play=True))
     c._on_status(status(20, "preparation", "350 ms to the hitting point"), 0)
     c._on_status(status(40, "awaiting", "too late to hit: 110 ms to the hitting point"), 0)
     c._on_outcome(Outcome(stamp_ns=900 * MS, ball_id=1, outcome="missed", p_WL=None, contact_time_ns=None,

@@ -2,9 +2,10 @@
 
 import numpy as np
 
+from interfaces.codec import encode
 from interfaces.messages import JointTorque
 from runtime.lockstep import FrameBarrier
-from sim_bridge.node import _Inbox
+from sim_bridge.node import JOINT_TORQUE, _Inbox
 
 
 def torque(seq: int, value: float, brake: bool = False) -> JointTorque:
@@ -23,6 +24,21 @@ def test_the_newest_answer_at_or_before_the_tick_is_taken_and_older_ones_dropped
     assert tick == 4  # no newer answer: the same one again (a deadline miss for tick 5)
     tick, tau = inbox.take_answer(6)
     assert tick == 6 and sorted(inbox.torques) == [6]
+
+
+def test_the_flat_values_off_the_bus_give_the_torque_a_message_gives():
+    """sim_bridge takes the driver's torques in as FlatCodec values (on the network thread): the same tick and
+    the same torque, bit for bit, as the decoded JointTorque."""
+    sent = JointTorque(stamp_ns=6_000_000, seq=3, tau=np.array([0.1, -2.5, 1e-9, 3.0, -0.0, 7.25, -1.0 / 3.0]),
+                       brake=False)
+    from_message, from_values = _Inbox(FrameBarrier(0)), _Inbox(FrameBarrier(0))
+    from_message.on_torque("k", sent)
+    from_values.on_torque("k", JOINT_TORQUE.unpack(encode(sent)))
+    (tick_m, tau_m), (tick_v, tau_v) = from_message.take_answer(3), from_values.take_answer(3)
+    assert tick_m == tick_v == 3 and tau_v.dtype == np.float64 and tau_v.tobytes() == tau_m.tobytes()
+    braking = _Inbox(FrameBarrier(0))
+    braking.on_torque("k", JOINT_TORQUE.unpack(encode(JointTorque(stamp_ns=0, seq=0, tau=np.ones(7), brake=True))))
+    assert braking.take_answer(0) == (0, None)
 
 
 def test_a_brake_answer_is_none():
