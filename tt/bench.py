@@ -48,7 +48,7 @@ from tt.preflight import check_deployment, sim_bridge_config
 from tt.reach import DEFINITION as REACH_DEFINITION
 from tt.reach import ReachModel, reach_levels, serve_of
 from tt.report import ball_row, summarize, timing_plots, timing_summary, write_results
-from tt.up import Stack
+from tt.up import Stack, thread_cpu_s, thread_ticks
 from tt.workers import DEFAULT_CHUNK_BALLS, ChunkJob, ChunkResult, describe, run_bench
 
 
@@ -452,6 +452,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                 if sim0 is None and collector.sim_ns:
                     sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
                     listener_cpu0_s = time.process_time()  # this process: the bench's listener
+                    threads0 = {**stack.thread_ticks(), LISTENER: thread_ticks(os.getpid())}
                 if sim0 is not None and (not progress or time.monotonic() - wall0 >= progress[-1][0] + 0.5):
                     progress.append((time.monotonic() - wall0, (collector.sim_ns - sim0) / 1e9))
                 if probes and collector.probes_done():
@@ -470,6 +471,8 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
         wall = time.monotonic() - wall0
         cpu_s = {name: used - cpu0_s.get(name, 0.0) for name, used in stack.cpu_seconds().items()}
         cpu_s[LISTENER] = time.process_time() - listener_cpu0_s
+        threads1 = {**stack.thread_ticks(), LISTENER: thread_ticks(os.getpid())}
+        cpu_threads_s = {name: thread_cpu_s(threads0.get(name, {}), ticks) for name, ticks in threads1.items()}
         counters = {}
         for name in (svc.name for svc in graph.services_in("sim")):
             try:
@@ -488,7 +491,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                           "progress_wall_sim_s": progress,
                           "hop_latency_window_sim_s": probes_sim_s or sim_s,
                           # CPU each process used from the first tick to the last ball [s]
-                          "cpu_s": cpu_s, "cores": os.cpu_count(),
+                          "cpu_s": cpu_s, "cpu_threads_s": cpu_threads_s, "cores": os.cpu_count(),
                           "counters": counters,
                           # the driver's deadline: the answer to tick k - torque_delay_ticks by the end of tick k
                           "realtime": {"ticks": ticks,

@@ -469,6 +469,33 @@ def _miss_section(s: dict[str, Any], balls: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+#: Threads below this share of one core are summed into "the rest" in the report's table [%].
+THREAD_SHARE_SHOWN = 0.5
+
+
+def _thread_section(s: dict[str, Any]) -> list[str]:
+    """Where each process's CPU went, by thread (`tt bench` multi-process runs: cpu_threads_s), as shares of
+    one core over the run's wall time, with the process's total from cpu_s beside it."""
+    threads, wall = s.get("cpu_threads_s"), s.get("wall_time_s")
+    if not threads or not wall:
+        return []
+    lines = ["", "## CPU by thread", "",
+             "Share of one core over the run, per thread alive at its end (the main thread is `main`; Zenoh's "
+             "network threads are `rx-*`, `tx-*`, `net-*`, `acc-*`; threads of one name summed). The process's "
+             "total also counts threads that ended and its child processes.", "",
+             "| process | total | threads |", "| --- | --- | --- |"]
+    totals = s.get("cpu_s") or {}
+    for process, used in sorted(threads.items(), key=lambda kv: -totals.get(kv[0], 0.0)):
+        shown = [(name, 100 * cpu / wall) for name, cpu in used.items() if 100 * cpu / wall >= THREAD_SHARE_SHOWN]
+        rest = 100 * sum(used.values()) / wall - sum(share for _, share in shown)
+        cells = [f"{name} {share:.1f} %" for name, share in shown]
+        if rest >= 0.05:
+            cells.append(f"the rest {rest:.1f} %")
+        total = f"{100 * totals[process] / wall:.1f} %" if process in totals else "-"
+        lines.append(f"| {process} | {total} | {', '.join(cells) or '-'} |")
+    return lines
+
+
 def _yes(x: bool | None) -> str:
     return "-" if x is None else ("yes" if x else "no")
 
@@ -538,6 +565,7 @@ def _report_md(s: dict[str, Any], plots: dict[str, str], balls: list[dict[str, A
             lines.append(f"| {a:.2f}-{b:.2f} | {row['n']} | {1e3 * row['position_median_m']:.1f} | "
                          f"{1e3 * row['position_p95_m']:.1f} | {1e3 * row['time_median_s']:.1f} | "
                          f"{1e3 * row['time_p95_s']:.1f} |")
+    lines += _thread_section(s)
     if s.get("chunks"):
         lines += ["", "## Chunks", "",
                   "| chunk | launcher seed | ball ids | serves | wall [s] | worker CPU [s] | sim [s] | worker |",

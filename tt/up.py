@@ -102,6 +102,33 @@ def _proc_stats() -> dict[int, tuple[int, int, int]]:
     return stats
 
 
+def thread_ticks(pid: int) -> dict[tuple[int, str], int]:
+    """The CPU ticks (utime + stime) of each thread of process `pid` by (thread id, name), from
+    /proc/PID/task/TID/stat: the main thread is named "main", the others by their OS name (Zenoh's "rx-0",
+    sim_bridge's "sim-render", ...). Empty when the process is gone or there is no /proc."""
+    ticks = {}
+    for entry in Path(f"/proc/{pid}/task").glob("[0-9]*/stat"):
+        try:
+            text = entry.read_text()
+        except OSError:
+            continue  # it ended meanwhile
+        tid = int(entry.parent.name)
+        fields = text.rsplit(")", 1)[1].split()
+        name = "main" if tid == pid else text[text.index("(") + 1:text.rindex(")")]
+        ticks[(tid, name)] = int(fields[11]) + int(fields[12])
+    return ticks
+
+
+def thread_cpu_s(before: dict[tuple[int, str], int], after: dict[tuple[int, str], int]) -> dict[str, float]:
+    """CPU [s] each thread name used between two `thread_ticks` of one process, threads of one name summed,
+    most first: the threads alive at `after` (one that started in between counts from zero)."""
+    tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
+    used: dict[str, float] = defaultdict(float)
+    for (tid, name), ticks in after.items():
+        used[name] += (ticks - before.get((tid, name), 0)) * tick_s
+    return dict(sorted(used.items(), key=lambda kv: -kv[1]))
+
+
 def _end_with_parent() -> None:
     """In a started process, before it runs: SIGTERM it when `tt up` (or `tt bench`) dies, even by kill -9,
     so that no service outlives the tool that started it (Linux's PR_SET_PDEATHSIG; elsewhere nothing)."""
@@ -166,6 +193,10 @@ class Stack:
                 todo.extend(children.get(pid, ()))
             used[name] = ticks * tick_s
         return used
+
+    def thread_ticks(self) -> dict[str, dict[tuple[int, str], int]]:
+        """`thread_ticks` of each running process, by its name: where its CPU goes (`thread_cpu_s`)."""
+        return {name: thread_ticks(proc.pid) for name, proc in self.procs.items() if proc.poll() is None}
 
     def dead(self) -> tuple[str, int] | None:
         for name, proc in self.procs.items():
