@@ -298,12 +298,15 @@ class Service:
         callback = zenoh.handlers.Callback(on_sample, indirect=False) if direct else on_sample
         self._declared.append(self.session.declare_subscriber(key, callback))
 
-    def subscribe_payloads(self, key: str, handler: Callable[[str, bytes], None]) -> None:
+    def subscribe_payloads(self, key: str, handler: Callable[[str, bytes], None], *, direct: bool = False) -> None:
         """Like `subscribe`, but the handler gets the raw payload and decodes it itself: for large
-        messages (camera frames) whose consumer checks them further and should unpack them once."""
+        messages (camera frames) whose consumer checks them further and should unpack them once. direct: as
+        for `subscribe`."""
         count_in = counter_name(key, "in")
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if direct:
+                keep_thread_state()
             self.count(count_in)
             try:
                 handler(str(sample.key_expr), sample.payload.to_bytes())
@@ -312,7 +315,8 @@ class Service:
                 self.log.exception("handler failed", extra={"fields": {"key": str(sample.key_expr),
                                                                        "error": repr(exc)}})
 
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        callback = zenoh.handlers.Callback(on_sample, indirect=False) if direct else on_sample
+        self._declared.append(self.session.declare_subscriber(key, callback))
 
     def subscribe_ring(self, key: str, capacity: int) -> RingSubscription:
         """The newest `capacity` payloads on `key`, kept by Zenoh itself until taken (`take()`): no Python runs

@@ -174,7 +174,8 @@ class PlannerNode:
         self._last_obs_ns: int | None = None  # stamp of the newest observation taken in
         self._missing: tuple[str, ...] = ()  # UPSTREAM services without a token, as the last idle status said
         self._seen: set[str] = set()
-        service.subscribe(keys.VISION_BALL, lambda _k, m: self._observations.put(m))
+        # queued by the network thread that received it: one wake-up less between an observation and its plan
+        service.subscribe(keys.VISION_BALL, lambda _k, m: self._observations.put(m), direct=True)
         self._driver_missing = False  # lockstep: sim_bridge steps on without the driver (its SimStatus)
         if lockstep:
             service.subscribe(keys.SIM_STATUS, self._on_sim_status)

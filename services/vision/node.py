@@ -71,8 +71,9 @@ class VisionNode:
         assembler = FrameSetAssembler(self.config.cameras)
         newest_ns: dict[str, int] = {}  # camera -> stamp of its newest frame
         # Frames are decoded by the core (it checks them against the calibrations), not by the generic
-        # subscriber, so that an image is unpacked once.
-        s.subscribe_payloads(keys.SIM_CAMERA_FRAME, lambda _key, payload: self._payloads.put(payload))
+        # subscriber, so that an image is unpacked once; queued by the network thread that received them (no
+        # hand-over to a callback thread: one wake-up less between a frame and its search)
+        s.subscribe_payloads(keys.SIM_CAMERA_FRAME, lambda _key, payload: self._payloads.put(payload), direct=True)
         s.ready(source="sim", cameras=",".join(self.config.cameras))
         timeout_s = self.config.frame_set_timeout_ms / 1e3
         while not s.stopping.is_set():

@@ -98,6 +98,31 @@ def test_a_direct_subscriber_runs_on_the_network_thread_and_counts_as_the_defaul
     assert threading.get_ident() not in threads and threads <= service_module._KEPT_THREAD_STATES
 
 
+def test_direct_payloads_run_on_the_network_thread_in_order_and_are_counted(pair):
+    """subscribe_payloads(direct=True) (vision's camera frames): every payload, in order, handed over by the
+    network thread that received it, counted as received; a frame-sized one arrives whole."""
+    a, b = pair
+    receiver = Service("vision", BusConfig(), session=b)
+    threads: set[int] = set()
+    got: list[bytes] = []
+
+    def on_payload(key: str, payload: bytes) -> None:
+        threads.add(threading.get_ident())
+        got.append(payload)
+
+    receiver.subscribe_payloads(keys.camera_frame_key("cam_left"), on_payload, direct=True)
+    pub = a.declare_publisher(keys.camera_frame_key("cam_left"))
+    assert _wait(lambda: bool(pub.matching_status.matching))
+    frame = bytes(range(256)) * 900  # 230 KB, as a 320x240 rgb8 image
+    for k in range(50):
+        pub.put(b"%d" % k)
+    pub.put(frame)
+    assert _wait(lambda: len(got) == 51)
+    assert got[:50] == [b"%d" % k for k in range(50)] and got[50] == frame
+    assert receiver.counters()[counter_name(keys.camera_frame_key("cam_left"), "in")] == 51
+    assert threading.get_ident() not in threads and threads <= service_module._KEPT_THREAD_STATES
+
+
 def test_a_ring_subscription_keeps_the_newest_payloads_until_taken_and_counts_them(pair):
     """Service.subscribe_ring (the planner's 500 Hz arm states): no handler runs per message; take() gives what
     came since the last take, oldest first, at most `capacity` of the newest, and counts them as received."""
