@@ -48,7 +48,7 @@ from tt.preflight import check_deployment, sim_bridge_config
 from tt.reach import DEFINITION as REACH_DEFINITION
 from tt.reach import ReachModel, reach_levels, serve_of
 from tt.report import ball_row, summarize, timing_plots, timing_summary, write_results
-from tt.up import Stack, thread_cpu_s, thread_ticks
+from tt.up import Stack, steal_s, thread_cpu_s, thread_ticks
 from tt.workers import DEFAULT_CHUNK_BALLS, ChunkJob, ChunkResult, describe, run_bench
 
 
@@ -453,6 +453,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                     sim0, wall0, cpu0_s = collector.sim_ns, time.monotonic(), stack.cpu_seconds()
                     listener_cpu0_s = time.process_time()  # this process: the bench's listener
                     threads0 = {**stack.thread_ticks(), LISTENER: thread_ticks(os.getpid())}
+                    steal0_s = steal_s()
                 if sim0 is not None and (not progress or time.monotonic() - wall0 >= progress[-1][0] + 0.5):
                     progress.append((time.monotonic() - wall0, (collector.sim_ns - sim0) / 1e9))
                 if probes and collector.probes_done():
@@ -473,6 +474,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
         cpu_s[LISTENER] = time.process_time() - listener_cpu0_s
         threads1 = {**stack.thread_ticks(), LISTENER: thread_ticks(os.getpid())}
         cpu_threads_s = {name: thread_cpu_s(threads0.get(name, {}), ticks) for name, ticks in threads1.items()}
+        steal1_s = steal_s()
         counters = {}
         for name in (svc.name for svc in graph.services_in("sim")):
             try:
@@ -497,6 +499,7 @@ def _run_multiprocess(args: argparse.Namespace, out: Path, port: int, on_ball: C
                           "realtime": {"ticks": ticks,
                                        "driver_deadline_misses": sim_counters.get("realtime_deadline_misses", 0),
                                        "late_ticks": sim_counters.get("realtime_ticks_late", 0),
+                                       "steal_s": None if steal0_s is None or steal1_s is None else steal1_s - steal0_s,
                                        "frame_sets_rendered": sim_counters.get("tt_sim_camera_cam_left_frame_out", 0),
                                        "frame_sets_dropped": sim_counters.get("realtime_frames_dropped", 0),
                                        "slips": sim_counters.get("realtime_slips", 0),

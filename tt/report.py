@@ -531,6 +531,9 @@ def _report_md(s: dict[str, Any], plots: dict[str, str], balls: list[dict[str, A
         lines.append(f"- realtime: {rt['driver_deadline_misses']} driver deadline misses of {rt['ticks']} ticks "
                      f"({100 * rt['driver_deadline_misses'] / rt['ticks']:.2f} %), {rt['slips']} slips, "
                      f"{dropped} of {rendered + dropped} frame sets dropped")
+        if rt.get("steal_s") is not None:  # a VM's whole-machine stalls: what no scheduling inside it prevents
+            lines.append(f"- steal (the hypervisor's time on this machine's vCPUs) over the run: "
+                         f"{1e3 * rt['steal_s']:.0f} ms of the {s.get('cores') or 1} cores' time")
     if rt and rt.get("frame_to_trajectory_ms"):  # from the driver's stamps (WamStatus.trajectory_latency_ns)
         ft = rt["frame_to_trajectory_ms"]
         lines.append("- frame -> trajectory at the driver: " + (

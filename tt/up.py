@@ -102,6 +102,17 @@ def _proc_stats() -> dict[int, tuple[int, int, int]]:
     return stats
 
 
+def steal_s() -> float | None:
+    """CPU time the hypervisor has given this machine's vCPUs to others so far, all CPUs together [s] (the
+    steal column of /proc/stat's first line), or None where there is none: on a VM a stall of the whole
+    machine shows here, and no scheduling inside it can prevent one."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK") if fields[0] == "cpu" and len(fields) > 8 else None
+    except (OSError, ValueError):
+        return None
+
+
 def thread_ticks(pid: int) -> dict[tuple[int, str], int]:
     """The CPU ticks (utime + stime) of each thread of process `pid` by (thread id, name), from
     /proc/PID/task/TID/stat: the main thread is named "main", the others by their OS name (Zenoh's "rx-0",

@@ -1,5 +1,5 @@
-"""Where a process's CPU goes, by thread (`tt bench` report, "CPU by thread"): /proc's per-thread ticks of a
-real process, the difference over a run by thread name, and the report's table."""
+"""Where a run's CPU goes (`tt bench` report): by thread ("CPU by thread": /proc's per-thread ticks of a real
+process, the difference over a run by thread name, the report's table), and the machine's steal."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from sim_bridge.node import name_os_thread
 from tt.report import _report_md, summarize
-from tt.up import thread_cpu_s, thread_ticks
+from tt.up import steal_s, thread_cpu_s, thread_ticks
 
 
 def test_a_busy_named_thread_is_seen_by_name_and_the_idle_one_is_not():
@@ -64,3 +64,14 @@ def test_the_report_gives_each_processs_threads_as_shares_of_a_core():
     assert rows == ["| sim_bridge | 50.0 % | sim-render 22.0 %, main 19.0 %, tx-0 6.0 % |",
                     "| vision | 10.0 % | main 9.0 %, the rest 0.5 % |"]
     assert "## CPU by thread" not in _report_md({**s, "cpu_threads_s": None}, {})
+
+
+def test_the_steal_is_read_from_proc_and_reported_in_realtime():
+    first = steal_s()
+    assert first is not None and first >= 0.0  # Linux: /proc/stat has the column
+    assert steal_s() >= first  # a counter since boot
+    base = {**summarize([], {"mode": "realtime"}), "cores": 2}
+    rt = {"ticks": 1000, "driver_deadline_misses": 0, "slips": 1}
+    assert "- steal (the hypervisor's time on this machine's vCPUs) over the run: 30 ms of the 2 cores' time" \
+        in _report_md({**base, "realtime": {**rt, "steal_s": 0.03}}, {})
+    assert "- steal" not in _report_md({**base, "realtime": {**rt, "steal_s": None}}, {})
