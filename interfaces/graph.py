@@ -74,7 +74,7 @@ def _links(*entries: str | Link) -> tuple[Link, ...]:
 SIM_BRIDGE = Participant(
     "sim_bridge", "sim_bridge", "the MuJoCo world: arm, ball, launcher, referee, rendered cameras",
     publishes=_links(keys.CLOCK, keys.SIM_CAMERA_FRAME, keys.SIM_CAMERA_CALIBRATION, keys.SIM_BALL_TRUTH,
-                     keys.SIM_OUTCOME, keys.SIM_WAM_STATE, keys.SIM_STATUS,
+                     keys.SIM_BALL_TRUTH_BATCH, keys.SIM_OUTCOME, keys.SIM_WAM_STATE, keys.SIM_STATUS,
                      Link(keys.SIM_LOCKSTEP_TICK, run_modes=("lockstep",))),
     subscribes=_links(keys.SIM_WAM_TORQUE, keys.PLANNER_STATUS, keys.SIM_SERVE),
     profiles=("sim",))
@@ -103,7 +103,8 @@ SERVICES: tuple[Participant, ...] = (SIM_BRIDGE, WAM_DRIVER, VISION, PLANNER)
 OPERATOR = Participant(
     "tt", "tt.cli", "the operator's tools: tt up, tt bench, recordings, scripts",
     publishes=_links(Link(keys.SIM_SERVE, profiles=("sim",))),
-    subscribes=_links(*(Link(k, profiles=("sim",)) for k in (keys.SIM_OUTCOME, keys.SIM_BALL_TRUTH, keys.SIM_WAM_STATE,
+    subscribes=_links(*(Link(k, profiles=("sim",)) for k in (keys.SIM_OUTCOME, keys.SIM_BALL_TRUTH,
+                                                              keys.SIM_BALL_TRUTH_BATCH, keys.SIM_WAM_STATE,
                                                               keys.SIM_WAM_TORQUE, keys.SIM_CAMERA_FRAME,
                                                               keys.SIM_STATUS)),
                       keys.VISION_BALL, keys.PLANNER_STATUS, keys.WAM_STATE))

@@ -13,6 +13,7 @@ from interfaces.messages import (
     ArmState,
     BallObservation,
     BallTruth,
+    BallTruthBatch,
     CameraCalibration,
     CameraFrame,
     Clock,
@@ -32,6 +33,7 @@ CLOCK = "tt/clock"
 SIM_CAMERA_FRAME = "tt/sim/camera/*/frame"
 SIM_CAMERA_CALIBRATION = "tt/sim/camera/*/calibration"
 SIM_BALL_TRUTH = "tt/sim/ball/truth"
+SIM_BALL_TRUTH_BATCH = "tt/sim/ball/truth_batch"
 SIM_OUTCOME = "tt/sim/outcome"
 SIM_SERVE = "tt/sim/serve"
 SIM_WAM_STATE = "tt/sim/wam/state"
@@ -71,6 +73,8 @@ TOPICS: tuple[Topic, ...] = (
           name_field="camera"),
     Topic(SIM_BALL_TRUTH, BallTruth, 500.0,
           "ground-truth ball state, one per control tick (for scoring and plots, never for the planner)"),
+    Topic(SIM_BALL_TRUTH_BATCH, BallTruthBatch, 50.0,
+          "the same ground truth, up to ten ticks a message (for listeners that want every tick: tt bench)"),
     Topic(SIM_OUTCOME, Outcome, None,
           "the referee's verdict, once per ball"),
     Topic(SIM_SERVE, ServeCommand, None,

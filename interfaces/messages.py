@@ -172,6 +172,41 @@ class BallTruth(Message):
     in_play: bool = spec("bool", "true from the serve until the referee's Outcome")
 
 
+TRUTH_BATCH_TICKS = 10
+"""Control ticks of ball truth in one BallTruthBatch at most: 50 messages a second instead of 500."""
+
+
+# Why batches: a listener that wants every tick (tt bench's scoring) pays for a message per tick, ~0.1 ms of CPU
+# at both ends on a 2-core machine. One ball and one in_play state per batch: a batch ends after
+# TRUTH_BATCH_TICKS ticks, before a tick of another ball or in_play state, and right after the first tick of a
+# ball in play, so that a listener hears of a serve at once (sim_bridge.node.TruthBatcher).
+@schema
+class BallTruthBatch(Message):
+    """BallTruth of `count` consecutive control ticks of one ball (rows count.. of the arrays are zero)."""
+
+    stamp_ns: int = stamp("sim time of the first tick; tick k of the batch is at stamp_ns + k period_ns")
+    period_ns: int = spec("int", "time between two ticks", unit="ns", lo=1)
+    count: int = spec("int", "ticks in the batch", lo=1, hi=TRUTH_BATCH_TICKS)
+    ball_id: int = spec("int", "ball_id of the ServeCommand that put this ball in play")
+    in_play: bool = spec("bool", "true from the serve until the referee's Outcome")
+    p_WB: np.ndarray = spec("array", "ball centre position, tick by tick", unit="m", frame="W",
+                            shape=(TRUTH_BATCH_TICKS, 3))
+    v_WB: np.ndarray = spec("array", "ball velocity, tick by tick", unit="m/s", frame="W",
+                            shape=(TRUTH_BATCH_TICKS, 3))
+    w_WB: np.ndarray = spec("array", "ball angular velocity, tick by tick", unit="rad/s", frame="W",
+                            shape=(TRUTH_BATCH_TICKS, 3))
+
+    def _check(self) -> None:
+        for name in ("p_WB", "v_WB", "w_WB"):
+            if np.any(getattr(self, name)[self.count:]):
+                raise FieldError(name, f"rows {self.count}.. must be zero (count is {self.count})")
+
+    def ticks(self) -> list[BallTruth]:
+        """The batch as the BallTruth of each of its ticks, in order."""
+        return [BallTruth(self.stamp_ns + k * self.period_ns, self.ball_id, self.p_WB[k], self.v_WB[k],
+                          self.w_WB[k], self.in_play) for k in range(self.count)]
+
+
 @schema
 class Outcome(Message):
     """The referee's verdict on one ball."""
@@ -376,7 +411,7 @@ class ServiceCounters(Message):
 
 
 MESSAGES: tuple[type[Message], ...] = (
-    Clock, CameraFrame, CameraCalibration, ArmState, JointTorque, BallTruth, Outcome, ServeCommand,
+    Clock, CameraFrame, CameraCalibration, ArmState, JointTorque, BallTruth, BallTruthBatch, Outcome, ServeCommand,
     BallObservation, PlannerStatus, JointTrajectory, WamState, WamStatus, LockstepTick, ServiceCounters,
     SimStatus,
 )

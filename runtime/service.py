@@ -68,7 +68,7 @@ def keep_thread_state() -> None:
     state for each callback and destroys it afterwards; in CPython 3.11 that maps and unmaps the state's frame
     stack every time (a bus pair at 500 Hz: 8.6 % of a core against 5.9 % when kept). One PyGILState_Ensure
     more, never released, keeps the state for the thread's life. Called with the GIL held (in a callback),
-    first thing in every direct handler (Service.subscribe(direct=True), `tt bench`'s ball-truth listener)."""
+    first thing in every direct handler (Service.subscribe(direct=True), subscribe_payloads(direct=True))."""
     ident = threading.get_ident()
     if ident not in _KEPT_THREAD_STATES:
         _KEPT_THREAD_STATES.add(ident)

@@ -55,8 +55,10 @@ import zenoh
 from interfaces import graph, keys
 from interfaces.codec import FlatCodec
 from interfaces.messages import (
+    TRUTH_BATCH_TICKS,
     ArmState,
     BallTruth,
+    BallTruthBatch,
     Clock,
     JointTorque,
     LockstepTick,
@@ -204,6 +206,46 @@ class _Inbox:
             return self.alive != before
 
 
+class TruthBatcher:
+    """Gathers the ball truth of consecutive ticks into BallTruthBatch messages (tt/sim/ball/truth_batch, the
+    message's rules): `add` each tick's values, `flush` at the end of the run."""
+
+    def __init__(self, period_ns: int, ticks: int = TRUTH_BATCH_TICKS) -> None:
+        self.period_ns = period_ns
+        self.ticks = ticks
+        self._rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._first: tuple[int, int, bool] | None = None  # (stamp_ns, ball_id, in_play) of the batch's first tick
+        self._last_ball: tuple[int, bool] | None = None  # (ball_id, in_play) of the tick before
+
+    def add(self, stamp_ns: int, ball_id: int, p_WB: np.ndarray, v_WB: np.ndarray, w_WB: np.ndarray,
+            in_play: bool) -> list[BallTruthBatch]:
+        """One tick's BallTruth values (world.ball_truth_values); returns the batches it completes, oldest first."""
+        done = []
+        first = self._first
+        if first is not None and ((ball_id, in_play) != first[1:]
+                                  or stamp_ns != first[0] + len(self._rows) * self.period_ns):
+            done += self.flush()
+        served = in_play and self._last_ball != (ball_id, True)  # the first tick of a ball in play
+        self._last_ball = (ball_id, in_play)
+        if self._first is None:
+            self._first = (stamp_ns, ball_id, in_play)
+        self._rows.append((p_WB, v_WB, w_WB))
+        if served or len(self._rows) == self.ticks:
+            done += self.flush()
+        return done
+
+    def flush(self) -> list[BallTruthBatch]:
+        """The batch gathered so far, if any."""
+        if self._first is None:
+            return []
+        (stamp_ns, ball_id, in_play), n = self._first, len(self._rows)
+        arrays = np.zeros((3, TRUTH_BATCH_TICKS, 3))
+        arrays[:, :n] = np.array(self._rows).transpose(1, 0, 2)
+        self._first, self._rows = None, []
+        return [BallTruthBatch(stamp_ns=stamp_ns, period_ns=self.period_ns, count=n, ball_id=ball_id,
+                               in_play=in_play, p_WB=arrays[0], v_WB=arrays[1], w_WB=arrays[2])]
+
+
 def name_os_thread(name: str) -> None:
     """Name the calling thread for the OS too (top -H, /proc/PID/task/TID/comm; 15 bytes at most), so that
     its CPU can be told from the other threads' (Python's names stay inside Python)."""
@@ -323,6 +365,8 @@ class SimBridge:
         self._pub_state = s.publisher(keys.SIM_WAM_STATE, block=lockstep)
         self._pub_tick = s.publisher(keys.SIM_LOCKSTEP_TICK, block=True) if lockstep else None
         self._pub_truth = s.publisher(keys.SIM_BALL_TRUTH, block=lockstep)
+        self._pub_truth_batch = s.publisher(keys.SIM_BALL_TRUTH_BATCH, block=lockstep)
+        self._truth_batcher = TruthBatcher(self.world.config.control_period_ns)
         self._pub_outcome = s.publisher(keys.SIM_OUTCOME, block=True)
         cams = self.world.config.cameras.names
         self._pub_frame = {c: s.publisher(keys.camera_frame_key(c), block=lockstep) for c in cams}
@@ -413,6 +457,8 @@ class SimBridge:
             self._publish_step(result)
             if not lockstep:
                 self._keep_pace(self.world.time_ns)
+        for batch in self._truth_batcher.flush():  # the run's last ticks
+            self._pub_truth_batch.put(batch)
         if self._render_thread.is_alive():
             self._snapshots.put(None)
             self._render_thread.join(5.0)
@@ -539,7 +585,10 @@ class SimBridge:
         for o in result.outcomes:
             self._pub_outcome.put(o)
             self.service.info("outcome", ball_id=o.ball_id, outcome=o.outcome)
-        self._pub_truth.put_packed(BALL_TRUTH, *self.world.ball_truth_values())
+        truth = self.world.ball_truth_values()
+        self._pub_truth.put_packed(BALL_TRUTH, *truth)
+        for batch in self._truth_batcher.add(*truth):
+            self._pub_truth_batch.put(batch)
 
     def _publish_calibrations(self, t_k: int) -> None:
         for cam, pub in self._pub_calib.items():

@@ -33,8 +33,6 @@ from typing import Any
 import numpy as np
 
 from interfaces import graph, keys
-from interfaces.codec import FlatCodec
-from interfaces.messages import BallTruth
 from runtime.bus import open_session
 from runtime.bus_config import IDENTITIES, BusConfig
 from runtime.deployment import DEFAULT_CONFIG, ConfigError, bus_config, load_deployment
@@ -170,10 +168,8 @@ def ball_printer(total: int) -> Callable[[int, str], None]:
 #: The name of this process's own CPU in `cpu_s`: its bus listener (and the progress loop) is part of what
 #: a realtime run costs the machine, so the budget counts it with the stack's processes.
 LISTENER = "tt bench (listener)"
-#: The ball truth's values without a Message (the listener gets 500 a second).
-BALL_TRUTH = FlatCodec(BallTruth)
-#: Ball truth kept between two takes: 20 s of ticks, where a take comes at least every 50 ms of wall time.
-TRUTH_RING = 10_000
+#: Ball truth batches kept between two takes: 20 s of ticks, where a take comes at least every 50 ms of wall time.
+TRUTH_RING = 1000
 
 #: The timing probes listen for at least this much sim time, and at most this much [ns].
 PROBE_MIN_SIM_NS, PROBE_MAX_SIM_NS = 5_000_000_000, 60_000_000_000  # 5 s: ~2500 samples a hop
@@ -224,11 +220,13 @@ class Collector:
 
         records = declare(((keys.SIM_OUTCOME, self._on_outcome), (keys.PLANNER_STATUS, self._on_status),
                            (keys.VISION_BALL, self._on_observation), (keys.WAM_STATUS, self._on_wam_status)))
-        # the ball truth comes every tick (500 Hz): kept by Zenoh in a ring until taken (`take_truth`), before
-        # every other message and by the progress loop, so that no Python runs per tick for it
+        # the ball truth of every tick, ten ticks a message (tt/sim/ball/truth_batch: a message per tick cost this
+        # listener and sim_bridge ~4 % of a core), kept by Zenoh in a ring until taken (`take_truth`), before
+        # every other message and by the progress loop
         import zenoh
 
-        self._truth_ring = session.declare_subscriber(keys.SIM_BALL_TRUTH, zenoh.handlers.RingChannel(TRUTH_RING))
+        self._truth_ring = session.declare_subscriber(keys.SIM_BALL_TRUTH_BATCH,
+                                                      zenoh.handlers.RingChannel(TRUTH_RING))
         records.append(self._truth_ring)
         probes = declare(((keys.WAM_STATE, self._on_wam_state), (keys.SIM_WAM_STATE, self._on_tick),
                           (keys.SIM_WAM_TORQUE, self._on_torque)))
@@ -270,19 +268,28 @@ class Collector:
         if self._truth_ring is None:
             return
         while (sample := self._truth_ring.try_recv()) is not None:
-            self.drops.use(keys.SIM_BALL_TRUTH, sample.payload.to_bytes(), self._on_truth, BALL_TRUTH.unpack)
+            self.drops.use(keys.SIM_BALL_TRUTH_BATCH, sample.payload.to_bytes(), self._on_truth_batch)
+
+    def _on_truth_batch(self, m):
+        p, v, w = m.p_WB.tolist(), m.v_WB.tolist(), m.w_WB.tolist()
+        for k in range(m.count):
+            self._truth(m.stamp_ns + k * m.period_ns, m.ball_id, m.in_play, p[k], v[k], w[k])
 
     def _on_truth(self, m):
-        self.sim_ns = max(self.sim_ns, m.stamp_ns)
+        """One tick's BallTruth."""
+        self._truth(m.stamp_ns, m.ball_id, m.in_play, list(m.p_WB), list(m.v_WB), list(m.w_WB))
+
+    def _truth(self, stamp_ns, ball_id, in_play, p_WB, v_WB, w_WB):
+        self.sim_ns = max(self.sim_ns, stamp_ns)
         if self.sim0_ns is None:
-            self.sim0_ns = m.stamp_ns
-        if m.in_play:
-            rec = self.records.get(m.ball_id)
+            self.sim0_ns = stamp_ns
+        if in_play:
+            rec = self.records.get(ball_id)
             if rec is None:
-                rec = self.records[m.ball_id] = BallRecord(m.ball_id, {"p_WB": list(m.p_WB), "v_WB": list(m.v_WB),
-                                                                       "w_WB": list(m.w_WB)}, None)
-            rec.truth.append((m.stamp_ns, list(m.p_WB)))
-            self._ball_in_play = m.ball_id
+                rec = self.records[ball_id] = BallRecord(ball_id, {"p_WB": list(p_WB), "v_WB": list(v_WB),
+                                                               "w_WB": list(w_WB)}, None)
+            rec.truth.append((stamp_ns, p_WB))
+            self._ball_in_play = ball_id
 
     def _on_outcome(self, m, _now):
         rec = self.records.setdefault(m.ball_id, BallRecord(m.ball_id, {}, None))

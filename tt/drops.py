@@ -17,7 +17,6 @@ from typing import Any
 
 from interfaces import keys
 from interfaces.codec import DecodeError
-from runtime.service import keep_thread_state
 
 #: At most one log line per this many seconds of wall time, however many messages are dropped [s].
 LOG_EVERY_S = 5.0
@@ -49,15 +48,11 @@ class Drops:
         self.log.warning(f"dropped {count} message(s) it could not use (last: {key}: {reason[:200]}); "
                          f"{self.total} dropped so far")
 
-    def handler(self, fn: Callable[[Any], None], decoder: Callable[[bytes], Any] | None = None,
-                on_network_thread: bool = False) -> Callable[[Any], None]:
+    def handler(self, fn: Callable[[Any], None],
+                decoder: Callable[[bytes], Any] | None = None) -> Callable[[Any], None]:
         """A subscriber callback that decodes the sample by its key (or with `decoder`, e.g. a FlatCodec's
-        `unpack`, which raises DecodeError the same way) and passes the message to `fn`. on_network_thread:
-        it will run on a Zenoh network thread (zenoh.handlers.Callback(indirect=False)), which then keeps
-        its Python thread state (runtime.service.keep_thread_state)."""
+        `unpack`, which raises DecodeError the same way) and passes the message to `fn`."""
         def on(sample: Any) -> None:
-            if on_network_thread:
-                keep_thread_state()
             self.use(str(sample.key_expr), sample.payload.to_bytes(), fn, decoder)
         return on
 

@@ -34,7 +34,7 @@ wait_for = ["wam_driver"]
     procs.start("router", "tt.router", "--config", str(cfg))
     s = session(port, "wam_driver")  # this test plays the driver: its identity on a secured bus
     watcher = session(port)  # and watches the rest as the operator's tools do
-    got = {"states": [], "frames": [], "truth": []}
+    got = {"states": [], "frames": [], "truth": [], "batches": []}
     lock = threading.Lock()
     pub = s.declare_publisher(keys.SIM_WAM_TORQUE)
 
@@ -56,11 +56,17 @@ wait_for = ["wam_driver"]
         with lock:
             got["truth"].append((msg.stamp_ns, *msg.p_WB, *msg.v_WB))
 
+    def on_batch(sample):
+        msg = keys.decode(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            got["batches"].append(msg)
+
     token = s.liveliness().declare_token("tt/alive/wam_driver")  # this test plays the driver
     subs = [s.declare_subscriber(keys.SIM_LOCKSTEP_TICK, lambda _sample: None),  # a lockstep driver listens to it
             s.declare_subscriber(keys.SIM_WAM_STATE, on_state),
             watcher.declare_subscriber(keys.SIM_CAMERA_FRAME, on_frame),
-            watcher.declare_subscriber(keys.SIM_BALL_TRUTH, on_truth)]
+            watcher.declare_subscriber(keys.SIM_BALL_TRUTH, on_truth),
+            watcher.declare_subscriber(keys.SIM_BALL_TRUTH_BATCH, on_batch)]
     try:
         wait_alive(s, "router")
         time.sleep(0.3)
@@ -104,6 +110,19 @@ def test_two_lockstep_runs_with_the_same_seed_give_identical_ball_truth(runs):
     assert len(a) == int(SIM_SECONDS / 0.002)
     assert np.ptp(a[:, 2]) > 1.0  # a ball really flew
     np.testing.assert_array_equal(a, b)
+
+
+def test_the_truth_batches_carry_every_ticks_ball_truth_bit_for_bit(runs):
+    """tt/sim/ball/truth_batch (tt bench's listener): the same values as the per-tick tt/sim/ball/truth, every
+    tick once and in order, ten ticks a message or fewer where a ball comes into play or goes."""
+    batches = runs[0]["batches"]
+    ticks = [(t.stamp_ns, *t.p_WB, *t.v_WB) for b in batches for t in b.ticks()]
+    assert ticks == runs[0]["truth"]
+    assert len(batches) < len(ticks) / 8  # mostly full batches
+    assert any(b.in_play and b.count == 1 for b in batches)  # a serve's first tick goes out at once
+    for b, after in zip(batches, [*batches[1:], None], strict=True):  # a short batch: a serve, a change, the end
+        assert (b.count == 10 or (b.in_play and b.count == 1) or after is None
+                or (after.ball_id, after.in_play) != (b.ball_id, b.in_play)), (b.stamp_ns, b.count)
 
 
 def test_a_silent_driver_is_named_braked_for_and_waited_for_again_once_it_answers(tmp_path):

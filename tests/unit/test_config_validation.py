@@ -208,15 +208,15 @@ def test_malformed_messages_are_dropped_counted_and_logged_at_most_once_per_inte
     assert len([r for r in caplog.records if "dropped" in r.getMessage()]) == 1
 
 
-def test_the_bench_listens_to_the_ball_truth_with_the_flat_decoder_and_the_same_drops(caplog):
-    """`tt bench` decodes the 500 Hz ball truth to its values (FlatCodec): a bad payload is dropped and counted
-    as with the full decoder, a good one reaches the handler with the message's fields."""
+def test_a_flat_decoder_drops_and_counts_as_the_full_one(caplog):
+    """Drops.handler with a FlatCodec decoder (the ball truth's values, as sim_bridge packs them): a bad payload
+    is dropped and counted as with the full decoder, a good one reaches the handler with the message's fields."""
     import numpy as np
 
     from interfaces import keys
     from interfaces.codec import encode
     from interfaces.messages import BallTruth
-    from tt.bench import BALL_TRUTH
+    from sim_bridge.node import BALL_TRUTH
     from tt.drops import Drops
 
     got = []

@@ -9,7 +9,8 @@ from interfaces.codec import DecodeError, Message, encode
 from interfaces.messages import MESSAGES, ArmState, CameraCalibration, CameraFrame, Clock, ServiceCounters
 
 CONTRACT_KEYS = {  # docs/interfaces.md: the streams, the calibrations, the lockstep tick and the counters queryable
-    "tt/clock", "tt/sim/camera/*/frame", "tt/sim/camera/*/calibration", "tt/sim/ball/truth", "tt/sim/outcome",
+    "tt/clock", "tt/sim/camera/*/frame", "tt/sim/camera/*/calibration", "tt/sim/ball/truth", "tt/sim/ball/truth_batch",
+    "tt/sim/outcome",
     "tt/sim/serve", "tt/sim/wam/state", "tt/sim/lockstep/tick", "tt/sim/wam/torque", "tt/vision/ball",
     "tt/planner/status", "tt/planner/trajectory", "tt/wam/state", "tt/wam/status", "tt/admin/*/counters",
     "tt/sim/status",

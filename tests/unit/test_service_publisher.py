@@ -111,7 +111,8 @@ def test_direct_payloads_run_on_the_network_thread_in_order_and_are_counted(pair
         got.append(payload)
 
     receiver.subscribe_payloads(keys.camera_frame_key("cam_left"), on_payload, direct=True)
-    pub = a.declare_publisher(keys.camera_frame_key("cam_left"))
+    # blocking, as lockstep's frames: a loaded machine must not drop a put of this test's burst
+    pub = a.declare_publisher(keys.camera_frame_key("cam_left"), congestion_control=zenoh.CongestionControl.BLOCK)
     assert _wait(lambda: bool(pub.matching_status.matching))
     frame = bytes(range(256)) * 900  # 230 KB, as a 320x240 rgb8 image
     for k in range(50):

@@ -15,30 +15,33 @@ from tt.up import steal_s, thread_cpu_s, thread_ticks
 
 
 def test_a_busy_named_thread_is_seen_by_name_and_the_idle_one_is_not():
-    go = threading.Event()
+    go, burnt, release = threading.Event(), threading.Event(), threading.Event()
 
-    def burn(name: str, busy: bool) -> None:
+    def work(name: str, busy: bool) -> None:
         name_os_thread(name)
         go.wait()
-        end = time.thread_time() + 0.3
-        while busy and time.thread_time() < end:
+        start = time.thread_time()
+        while busy and time.thread_time() - start < 0.15:  # its own CPU: however busy the machine is
             pass
-        time.sleep(0.05 if busy else 0.35)
+        if busy:
+            burnt.set()
+        release.wait(30.0)  # alive when the test looks again
 
-    workers = [threading.Thread(target=burn, args=("tt-test-busy", True)),
-               threading.Thread(target=burn, args=("tt-test-idle", False))]
+    workers = [threading.Thread(target=work, args=("tt-test-busy", True)),
+               threading.Thread(target=work, args=("tt-test-idle", False))]
     for w in workers:
         w.start()
     time.sleep(0.05)  # both named
     before = thread_ticks(os.getpid())
     go.set()
-    time.sleep(0.2)  # the busy one is still burning: alive at `after`
+    assert burnt.wait(30.0)
     after = thread_ticks(os.getpid())
+    release.set()
     for w in workers:
         w.join()
     assert any(name == "main" and tid == os.getpid() for tid, name in before)
     used = thread_cpu_s(before, after)
-    assert used["tt-test-busy"] >= 0.1  # ~0.2 s burnt between the two looks (10 ms ticks)
+    assert used["tt-test-busy"] >= 0.12  # 0.15 s burnt between the two looks (10 ms ticks)
     assert used["tt-test-idle"] <= 0.02
     assert list(used)[0] == "tt-test-busy"  # most first
     assert thread_ticks(2**22 + 12345) == {}  # no such process
