@@ -22,10 +22,12 @@ from interfaces.messages import (
     MESSAGES,
     OUTCOMES,
     STAGES,
+    TRUTH_BATCH_TICKS,
     WAM_STATES,
     ArmState,
     BallObservation,
     BallTruth,
+    BallTruthBatch,
     CameraCalibration,
     CameraFrame,
     Clock,
@@ -132,6 +134,19 @@ def planner_statuses(draw: st.DrawFn) -> PlannerStatus:
 
 
 @st.composite
+def truth_batches(draw: st.DrawFn) -> BallTruthBatch:
+    n = draw(st.integers(1, TRUTH_BATCH_TICKS))
+
+    def rows() -> np.ndarray:
+        a = draw(arr(TRUTH_BATCH_TICKS, 3))
+        a[n:] = 0.0  # the rows past count are zero
+        return a
+
+    return BallTruthBatch(stamp_ns=draw(ns), period_ns=draw(st.integers(1, INT64_MAX)), count=n, ball_id=draw(ns),
+                          in_play=draw(st.booleans()), p_WB=rows(), v_WB=rows(), w_WB=rows())
+
+
+@st.composite
 def trajectories(draw: st.DrawFn) -> JointTrajectory:
     t0 = draw(small_ns)
     segments = []
@@ -150,6 +165,7 @@ STRATEGIES: dict[type[Message], st.SearchStrategy[Message]] = {
     JointTorque: st.builds(JointTorque, stamp_ns=ns, seq=ns, tau=arr(7), brake=st.booleans()),
     BallTruth: st.builds(BallTruth, stamp_ns=ns, ball_id=ns, p_WB=arr(3), v_WB=arr(3), w_WB=arr(3),
                          in_play=st.booleans()),
+    BallTruthBatch: truth_batches(),
     Outcome: outcomes(),
     ServeCommand: serves(),
     BallObservation: observations(),
