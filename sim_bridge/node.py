@@ -141,7 +141,7 @@ class _Inbox:
         self.alive: frozenset[str] | None = None  # the WATCHED services holding their token (None: not looked yet)
         self._absent_looks: Counter[str] = Counter()
 
-    def on_torque(self, _key: str, msg: JointTorque | Any) -> None:
+    def on_torque(self, _key: str, msg: Any) -> None:
         """A JointTorque, or its values (FlatCodec(JointTorque).unpack: the same fields, tau a list)."""
         tau = None if msg.brake else np.asarray(msg.tau)
         with self.cond:
@@ -210,9 +210,8 @@ class TruthBatcher:
     """Gathers the ball truth of consecutive ticks into BallTruthBatch messages (tt/sim/ball/truth_batch, the
     message's rules): `add` each tick's values, `flush` at the end of the run."""
 
-    def __init__(self, period_ns: int, ticks: int = TRUTH_BATCH_TICKS) -> None:
+    def __init__(self, period_ns: int) -> None:
         self.period_ns = period_ns
-        self.ticks = ticks
         self._rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._first: tuple[int, int, bool] | None = None  # (stamp_ns, ball_id, in_play) of the batch's first tick
         self._last_ball: tuple[int, bool] | None = None  # (ball_id, in_play) of the tick before
@@ -230,7 +229,7 @@ class TruthBatcher:
         if self._first is None:
             self._first = (stamp_ns, ball_id, in_play)
         self._rows.append((p_WB, v_WB, w_WB))
-        if served or len(self._rows) == self.ticks:
+        if served or len(self._rows) == TRUTH_BATCH_TICKS:
             done += self.flush()
         return done
 

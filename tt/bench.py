@@ -275,11 +275,8 @@ class Collector:
         for k in range(m.count):
             self._truth(m.stamp_ns + k * m.period_ns, m.ball_id, m.in_play, p[k], v[k], w[k])
 
-    def _on_truth(self, m):
-        """One tick's BallTruth."""
-        self._truth(m.stamp_ns, m.ball_id, m.in_play, list(m.p_WB), list(m.v_WB), list(m.w_WB))
-
     def _truth(self, stamp_ns, ball_id, in_play, p_WB, v_WB, w_WB):
+        """One tick's ball truth (p_WB [m], v_WB [m/s], w_WB [rad/s] as lists): the clock, and the ball in play."""
         self.sim_ns = max(self.sim_ns, stamp_ns)
         if self.sim0_ns is None:
             self.sim0_ns = stamp_ns

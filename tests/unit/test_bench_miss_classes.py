@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from interfaces.messages import BallTruth, Outcome, PlannerStatus
+from interfaces.messages import Outcome, PlannerStatus
+from sim_bridge.node import TruthBatcher
 from tt.bench import Collector, lost_lines, miss_line
 from tt.inprocess import PLANNER_LOG_LEN, BallRecord
 from tt.report import miss_class, miss_summary, planner_reason, reason_kind, spin_kind, summarize, write_results
@@ -146,8 +147,9 @@ def test_the_multi_process_listener_keeps_the_planners_statuses_of_the_ball_in_p
                              goal_bounce_xy_W=None, goal_net_z_W=None, trajectory_seq=None, reason=reason)
 
     c = Collector()
-    c._on_truth(BallTruth(stamp_ns=2 * MS, ball_id=1, p_WB=np.array([0.0, 1.6, 0.3]), v_WB=np.array([0.0, -6.0, 0.0]),
-                          w_WB=np.array([50.0, 0.0, 0.0]), in_play=True))
+    (serve,) = TruthBatcher(2 * MS).add(2 * MS, 1, np.array([0.0, 1.6, 0.3]), np.array([0.0, -6.0, 0.0]),
+                                        np.array([50.0, 0.0, 0.0]), True)  # a serve's first tick, in a batch alone
+    c._on_truth_batch(serve)
     c._on_status(status(20, "preparation", "350 ms to the hitting point"), 0)
     c._on_status(status(40, "awaiting", "too late to hit: 110 ms to the hitting point"), 0)
     c._on_outcome(Outcome(stamp_ns=900 * MS, ball_id=1, outcome="missed", p_WL=None, contact_time_ns=None,
