@@ -52,7 +52,13 @@ def test_the_ball_truth_comes_in_from_its_ring_before_the_next_message_and_bad_p
         assert collector.drops.counts[keys.SIM_BALL_TRUTH_BATCH] == 2
         for batch in TruthBatcher(2 * MS).add(*_tick(202, 6, in_play=True)):  # a serve's first tick, alone
             truth.put(encode(batch))
-    assert _wait(lambda: collector.take_truth() or collector.sim_ns == 202 * MS)  # the progress loop's take
-    assert collector.records[6].serve_W["p_WB"] == [0.0, 1.0 - 2.02, 0.3]
+
+    def progress_loop_take() -> bool:
+        with collector.lock:
+            collector.take_truth()
+            return collector.sim_ns == 202 * MS
+
+    assert _wait(progress_loop_take)
+    assert collector.records[6].serve_W["p_WB"] == [0.0, 1.0 - 0.01 * 202, 0.3]
     for sub in records + probes:
         sub.undeclare()
