@@ -586,8 +586,9 @@ class SimBridge:
             self.service.info("outcome", ball_id=o.ball_id, outcome=o.outcome)
         truth = self.world.ball_truth_values()
         self._pub_truth.put_packed(BALL_TRUTH, *truth)
-        for batch in self._truth_batcher.add(*truth):
-            self._pub_truth_batch.put(batch)
+        if self._pub_truth_batch.wanted():  # nobody listening (tt up alone): no batching work every tick
+            for batch in self._truth_batcher.add(*truth):
+                self._pub_truth_batch.put(batch)
 
     def _publish_calibrations(self, t_k: int) -> None:
         for cam, pub in self._pub_calib.items():
